@@ -1,0 +1,38 @@
+"""Trajectory data: episode datasets (hub, Minari, local collection), validation, summary, the collator.
+
+Data flows source → validated episode `datasets.Dataset` → `DecisionTrajectoryCollator` → Trainer.
+"""
+
+from .collator import BATCH_KEYS, DecisionTrajectoryCollator, discounted_returns_to_go
+from .collect import collect, make_policy, make_recording_env, register_policy
+from .episodes import episode_features, episodes_to_dataset, get_metadata, set_metadata
+from .hub_source import HUB_COLUMNS, from_hub
+from .load import load_episodes
+from .minari_source import from_minari, open_minari
+from .segments import TrajectorySegments
+from .summary import DatasetSummary, summarize
+from .validation import validate_episode, validate_episodes
+
+__all__ = [
+    "BATCH_KEYS",
+    "DatasetSummary",
+    "DecisionTrajectoryCollator",
+    "HUB_COLUMNS",
+    "TrajectorySegments",
+    "collect",
+    "discounted_returns_to_go",
+    "episode_features",
+    "episodes_to_dataset",
+    "from_hub",
+    "from_minari",
+    "get_metadata",
+    "load_episodes",
+    "make_policy",
+    "make_recording_env",
+    "open_minari",
+    "register_policy",
+    "set_metadata",
+    "summarize",
+    "validate_episode",
+    "validate_episodes",
+]

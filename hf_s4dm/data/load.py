@@ -1,0 +1,41 @@
+"""Opening an episode dataset from whatever a user names: a saved dataset folder, a hub-layout file, a Minari id."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import datasets
+
+from .hub_source import LOCAL_BUILDERS, from_hub
+from .minari_source import from_minari
+
+
+def load_episodes(path_or_id: str, name: str | None = None, progress: bool = True) -> datasets.Dataset:
+    """The episode dataset behind `path_or_id`.
+
+    In order: a folder written by `Dataset.save_to_disk` (an episode dataset, loaded as is); a Minari dataset
+    folder; a local parquet/arrow/json file in the D4RL v2 layout (`from_hub`); a local Minari id; a hub id
+    (`from_hub(path_or_id, name)`). Returns the episode dataset; raises FileNotFoundError when nothing matches.
+    """
+    path = Path(path_or_id)
+    if (path / "dataset_info.json").is_file() and (path / "state.json").is_file():
+        return datasets.load_from_disk(str(path))
+    if (path / "data" / "metadata.json").is_file() or (path / "metadata.json").is_file():
+        return from_minari(path, progress=progress)
+    if path.is_file() or path.suffix in LOCAL_BUILDERS:
+        return from_hub(str(path), name, progress=progress)
+    try:
+        return from_minari(path_or_id, progress=progress)
+    except FileNotFoundError as minari_error:
+        if path_or_id.count("/") != 1:
+            raise
+        try:
+            return from_hub(path_or_id, name, progress=progress)
+        except Exception as hub_error:
+            raise FileNotFoundError(
+                f"{path_or_id!r} is neither a local Minari dataset ({minari_error}) nor loadable from the hub "
+                f"({hub_error})"
+            ) from None
+
+
+__all__ = ["load_episodes"]

@@ -1,0 +1,137 @@
+"""Minari datasets as episode datasets: N+1 observations per episode, Box or Dict observation spaces.
+
+A Minari episode holds N+1 observations (the last one after the final action) and N actions, rewards,
+terminations and truncations. Decision models pair s_t with a_t, so the episode dataset keeps the first N
+observations; the last one is used only to relabel Fetch rewards (r_t depends on the goal after step t).
+Fetch dict observations become observation ⊕ achieved_goal ⊕ desired_goal, with the goal columns kept.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import datasets
+import gymnasium as gym
+import minari
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..envs.fetch import GOAL_KEYS, RewardType, flatten_goal_observation, goal_reward
+from .episodes import episodes_to_dataset
+
+
+def open_minari(dataset_or_id: str | os.PathLike | minari.MinariDataset) -> minari.MinariDataset:
+    """A local Minari dataset from an id (under MINARI_DATASETS_PATH), a dataset folder, or as given.
+
+    Raises FileNotFoundError naming the id, where Minari looked, and the datasets it has.
+    """
+    if isinstance(dataset_or_id, minari.MinariDataset):
+        return dataset_or_id
+    if not isinstance(dataset_or_id, (str, os.PathLike)):
+        raise ValueError(
+            f"from_minari: expected a Minari dataset, id or path, got {type(dataset_or_id).__name__}"
+        )
+    path = Path(dataset_or_id)
+    for data_path in (path / "data", path):
+        if (data_path / "metadata.json").is_file():
+            return minari.MinariDataset(data_path)
+    try:
+        return minari.load_dataset(str(dataset_or_id))  # local only: tests and CI have no hub
+    except FileNotFoundError as err:
+        local = sorted(minari.list_local_datasets())
+        raise FileNotFoundError(
+            f"Minari dataset {str(dataset_or_id)!r} not found locally ({err}). Local datasets: {local or 'none'}. "
+            "Collect one with `hf-s4dm collect`, or set MINARI_DATASETS_PATH to where it lives."
+        ) from None
+
+
+def _flat_observations(space: gym.Space, observations, where: str) -> dict[str, np.ndarray]:
+    """observations (N+1, state_dim) and, for goal-conditioned dicts, achieved_goal / desired_goal (N+1, g)."""
+    if isinstance(space, gym.spaces.Box):
+        return {"observations": np.asarray(observations, dtype=np.float32).reshape(len(observations), -1)}
+    if isinstance(space, gym.spaces.Dict):
+        if set(GOAL_KEYS) <= set(space.keys()):
+            return {
+                "observations": flatten_goal_observation(observations),  # (N+1, obs + 2 * goal)
+                "achieved_goal": np.asarray(observations["achieved_goal"], dtype=np.float32),
+                "desired_goal": np.asarray(observations["desired_goal"], dtype=np.float32),
+            }
+        if all(isinstance(s, gym.spaces.Box) for s in space.values()):
+            # Other dict spaces: concatenated in the space's (sorted) key order, as gymnasium's flatten does.
+            parts = [np.asarray(observations[k], dtype=np.float32) for k in space.keys()]
+            return {"observations": np.concatenate([p.reshape(len(p), -1) for p in parts], axis=-1)}
+    raise ValueError(
+        f"{where}: observation space {space} is not supported; use a Box, a Fetch goal Dict, or a Dict of Boxes"
+    )
+
+
+def from_minari(
+    dataset_or_id: str | os.PathLike | minari.MinariDataset,
+    reward_type: RewardType | None = None,
+    env_id: str | None = None,
+    progress: bool = True,
+) -> datasets.Dataset:
+    """Convert a Minari dataset into an episode `datasets.Dataset` (see `episodes.py` for the columns).
+
+    `reward_type` ("dense" = −‖achieved − desired‖, seed 001; or "sparse" −1/0) relabels goal-conditioned
+    rewards from the goals after each step; None keeps the recorded rewards. `env_id` defaults to the
+    dataset's env spec. Returns the dataset with metadata {env_id, source, reward_type, minari_id, statistics}.
+    Raises ValueError naming the episode and field for bad data, FileNotFoundError for an unknown id.
+    """
+    if reward_type not in (None, "dense", "sparse"):
+        raise ValueError(f"from_minari: reward_type must be None, 'dense' or 'sparse', got {reward_type!r}")
+    dataset = open_minari(dataset_or_id)
+    dataset_id = dataset.spec.dataset_id
+    source = f"minari:{dataset_id}"
+    space = dataset.observation_space
+    goal_conditioned = isinstance(space, gym.spaces.Dict) and set(GOAL_KEYS) <= set(space.keys())
+    if reward_type is not None and not goal_conditioned:
+        raise ValueError(f"{source}: reward_type={reward_type!r} relabels goal-conditioned (Fetch) data only")
+    if env_id is None and dataset.spec.env_spec is not None:
+        env_id = dataset.spec.env_spec.id
+    indices = list(dataset.episode_indices)
+    meta = {m["id"]: m for m in dataset.storage.get_episode_metadata(indices)}
+
+    def rows():
+        for episode in tqdm(
+            dataset.iterate_episodes(indices),
+            total=len(indices),
+            desc=f"from_minari {dataset_id}",
+            disable=not progress,
+        ):
+            where = f"{source}: episode {episode.id}"
+            flat = _flat_observations(space, episode.observations, where)
+            n = len(episode.actions)
+            if len(flat["observations"]) != n + 1:
+                raise ValueError(
+                    f"{where}, field 'observations': {len(flat['observations'])} rows for {n} actions; a Minari "
+                    "episode holds one observation more than actions"
+                )
+            rewards = episode.rewards
+            if reward_type is not None:
+                # r_t is earned by a_t: the goal distance after the step, as Fetch's compute_reward does.
+                rewards = goal_reward(
+                    flat["achieved_goal"][1:], flat["desired_goal"][1:], reward_type
+                )  # (N,)
+            info = meta.get(episode.id, {})
+            yield {
+                **{k: v[:n] for k, v in flat.items()},  # drop the final observation (no action pairs with it)
+                "actions": episode.actions,
+                "rewards": rewards,
+                "terminations": episode.terminations,
+                "truncations": episode.truncations,
+                "episode_id": episode.id,
+                "seed": info.get("seed"),
+                "policy": info.get("policy") or dataset.storage.metadata.get("algorithm_name"),
+            }
+
+    return episodes_to_dataset(
+        rows(),
+        env_id=env_id,
+        source=source,
+        extra_metadata={"minari_id": dataset_id, "reward_type": reward_type or "recorded"},
+    )
+
+
+__all__ = ["from_minari", "open_minari"]
