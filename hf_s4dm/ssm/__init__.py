@@ -1,0 +1,21 @@
+"""The S4 layer of S4DM: kernels (dplr = S4 with HiPPO-LegS and the Cauchy kernel; diag = S4D), the causal
+FFT convolution and its recurrence, the residual block, and the optimizer groups of the SSM parameters.
+
+Files here import only torch, numpy, math, typing and each other (single-level relative imports): they are
+copied flat into `trust_remote_code` checkpoints.
+"""
+
+from .ssm_block import S4Block
+from .ssm_kernel_diag import S4DKernel
+from .ssm_kernel_dplr import S4DPLRKernel
+from .ssm_layer import S4Layer
+from .ssm_optim import register_ssm_parameter, ssm_parameter_groups
+
+__all__ = [
+    "S4Block",
+    "S4DKernel",
+    "S4DPLRKernel",
+    "S4Layer",
+    "register_ssm_parameter",
+    "ssm_parameter_groups",
+]

@@ -1,0 +1,157 @@
+"""S4 proper: the HiPPO-LegS kernel in diagonal-plus-low-rank form, through the Cauchy kernel and Woodbury."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .ssm_cauchy import cauchy_conj
+from .ssm_init import init_log_dt, nplr_legs
+from .ssm_optim import register_ssm_parameter
+from .ssm_step_cache import StepCache
+
+
+class S4DPLRKernel(nn.Module):
+    """S4 kernel with A = Λ - P P* (HiPPO-LegS normal plus rank 1), bilinear discretisation, learned C̃.
+
+    Per channel (H of them): Λ = -exp(log_A_real) + i A_imag, P, B, C̃ complex, N/2 modes, one of each
+    conjugate pair. Tying Q = P keeps A + A* = 2 Re Λ - 2 P P* negative definite, so A stays stable.
+
+    The kernel of length l_max is the inverse FFT of the truncated generating function at the l_max roots of
+    unity ω (only l_max//2 + 1 of them, the kernel is real): with the bilinear transform,
+        K̂(ω) = C̃ (I - dA ω)^-1 dB = 2 C̃ [2(1-ω)/Δ - (1+ω) A]^-1 B,
+    a Cauchy sum over the diagonal Λ plus a Woodbury correction for the rank-1 P P*. C̃ = C (I - dA^l_max)
+    absorbs the truncation, so C̃ is tied to `l_max`: `forward(L)` returns the first L entries for L <= l_max.
+    The identity needs the bilinear transform, whose dA is a Möbius function of A, so (I - dA ω)^-1 is a
+    resolvent of A itself. Zero-order hold gives dA = exp(ΔA), which for a non-diagonal A has no such
+    resolvent form (exp of a DPLR matrix is not DPLR), hence no Cauchy kernel: this class is bilinear only.
+    """
+
+    def __init__(
+        self,
+        d_model: int,
+        d_state: int = 64,
+        init: str = "legs",
+        dt_min: float = 1e-3,
+        dt_max: float = 1e-1,
+        l_max: int = 1024,
+        lr: float = 1e-3,
+    ):
+        super().__init__()
+        if init != "legs":
+            raise ValueError(f"S4DPLRKernel: init={init!r} is not supported, dplr is HiPPO-LegS ('legs')")
+        if l_max < 1:
+            raise ValueError(f"S4DPLRKernel: l_max must be >= 1, got {l_max}")
+        H, N = d_model, d_state
+        self.H, self.N, self.l_max = H, N, int(l_max)
+        Lam, P, B, _ = nplr_legs(N)  # (N/2,) each, complex128 on the CPU
+
+        def per_channel(z: torch.Tensor) -> torch.Tensor:
+            return torch.view_as_real(z.to(torch.complex64)).repeat(H, 1, 1)  # (H, N/2, 2)
+
+        register_ssm_parameter(self, "log_dt", init_log_dt(H, dt_min, dt_max), lr)  # (H,)
+        register_ssm_parameter(self, "log_A_real", torch.log(-Lam.real).float().repeat(H, 1), lr)  # (H, N/2)
+        register_ssm_parameter(self, "A_imag", Lam.imag.float().repeat(H, 1), lr)  # (H, N/2)
+        register_ssm_parameter(self, "P", per_channel(P), lr)  # (H, N/2, 2)
+        register_ssm_parameter(self, "B", per_channel(B), lr)  # (H, N/2, 2)
+        # C̃ ("C tilde" of state-spaces/s4) for length l_max; complex normal, stored as real pairs.
+        self.C = nn.Parameter(
+            torch.view_as_real(torch.randn(H, N // 2, dtype=torch.complex64))
+        )  # (H, N/2, 2)
+        self._step = StepCache()
+
+    def _ssm(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(Δ (H,), Λ, P, B, C̃ (H, N/2) complex64)."""
+        Lam = torch.complex(-torch.exp(self.log_A_real), self.A_imag)  # (H, N/2), Re Λ < 0
+        parts = (torch.view_as_complex(t) for t in (self.P, self.B, self.C))
+        return (torch.exp(self.log_dt), Lam, *parts)
+
+    def forward(self, L: int) -> torch.Tensor:
+        """The convolution kernel K (H, L), float32: the first L entries of the length-l_max kernel."""
+        if not 1 <= L <= self.l_max:
+            raise ValueError(
+                f"S4DPLRKernel: kernel length L={L} is outside [1, l_max={self.l_max}]; C̃ is tied to l_max. "
+                "Build the model with a larger max_length (l_max = tokens_per_step * max_length) or feed shorter sequences."
+            )
+        dt, Lam, P, B, C = self._ssm()
+        Lk = self.l_max
+        k = torch.arange(Lk // 2 + 1, device=dt.device, dtype=torch.float64)  # (F,)
+        # 1 - ω and 1 + ω for ω = exp(-2πik/l_max) in closed form (accurate near ω = ±1), float64 then cast.
+        half_angle = torch.exp(-1j * math.pi * k / Lk)  # (F,)
+        one_minus = (2j * torch.sin(math.pi * k / Lk) * half_angle).to(torch.complex64)  # (F,)
+        b = (2 * torch.cos(math.pi * k / Lk) * half_angle).to(torch.complex64)  # (F,) 1 + ω
+        a = 2 * one_minus[None, :] / dt[:, None]  # (H, F) 2(1-ω)/Δ
+        v = torch.stack([C * B, C * P, P.conj() * B, (P.abs() ** 2).to(P.dtype)])  # (4, H, N/2)
+        r = cauchy_conj(v, Lam, a, b)  # (4, H, F)
+        r_CB, r_CP, r_QB, r_QP = r.unbind(0)  # (H, F) each
+        k_f = 2 * (r_CB - b * r_CP * r_QB / (1 + b * r_QP))  # (H, F) Woodbury for the rank-1 term
+        return torch.fft.irfft(k_f, n=Lk)[..., :L]  # (H, L)
+
+    # ------------------------------------------------------------------ recurrence
+    @torch.no_grad()
+    def setup_step(self) -> None:
+        """Discretise once for `step`: the Woodbury factors of the bilinear step and the true C.
+
+        C = C̃ (I - dA^l_max)^-1 needs dA densely: done once, in float64, as a real (H, N, N) matrix in the
+        basis U x = √2 (Re x, Im x) of the conj-expanded state (4x cheaper than complex).
+        """
+        dt, Lam, P, B, Ct = (t.to(torch.complex128) for t in self._ssm())
+        dt = dt.real  # (H,)
+        H, M = Lam.shape
+        N = 2 * M
+        full = [torch.cat([z, z.conj()], dim=-1) for z in (Lam, P, Ct)]  # (H, N) each
+        A = torch.diag_embed(full[0]) - full[1][:, :, None] * full[1].conj()[:, None, :]  # (H, N, N)
+        eye_m = torch.eye(M, dtype=torch.complex128, device=dt.device)
+        U = torch.cat([torch.cat([eye_m, eye_m], 1), torch.cat([-1j * eye_m, 1j * eye_m], 1)], 0) / math.sqrt(
+            2
+        )
+        A_r = (U @ A @ U.conj().T).real  # (H, N, N) real: A is conj-symmetric
+        eye = torch.eye(N, dtype=torch.float64, device=dt.device)
+        half = (dt / 2)[:, None, None]  # (H, 1, 1)
+        dA_r = torch.linalg.solve(eye - half * A_r, eye + half * A_r)  # (H, N, N)
+        dA_L = torch.linalg.matrix_power(dA_r, self.l_max)  # (H, N, N)
+        ct_r = (full[2] @ U.conj().T).real  # (H, N)
+        c_r = torch.linalg.solve((eye - dA_L).transpose(-1, -2), ct_r[..., None])[..., 0]  # (H, N)
+        C = (c_r.to(torch.complex128) @ U)[:, :M]  # (H, N/2) the true C, one of each pair
+
+        # Bilinear step x_t = (I - Δ/2 A)^-1 [(I + Δ/2 A) x_{t-1} + Δ B u_t] with A = Λ - P P*:
+        # the inverse by Woodbury, (G + Δ/2 P P*)^-1 = G^-1 - G^-1 P coef P* G^-1, G = I - Δ/2 Λ diagonal.
+        # Over conj pairs, P* x = 2 Re Σ_half conj(P) x is real, so the state keeps N/2 modes.
+        dt_ = dt[:, None]  # (H, 1)
+        E = 1 + dt_ / 2 * Lam  # (H, N/2)
+        Dg = 1 / (1 - dt_ / 2 * Lam)  # (H, N/2) G^-1
+        s = 2 * (P.abs() ** 2 * Dg.real).sum(-1)  # (H,) P* G^-1 P
+        coef = (dt / 2) / (1 + dt / 2 * s)  # (H,)
+        DPcoef = Dg * P * coef[:, None]  # (H, N/2)
+        z = Dg * dt_ * B  # (H, N/2)
+        dB = z - DPcoef * 2 * (P.conj() * z).sum(-1).real[:, None]  # (H, N/2) (I - Δ/2 A)^-1 Δ B
+        factors = {
+            "E": E,
+            "halfP": dt_ / 2 * P,
+            "Pc": P.conj(),
+            "Dg": Dg,
+            "DPcoef": DPcoef,
+            "dB": dB,
+            "dC": C,
+        }
+        # The recurrence stays in complex128: O(H·N) per token is cheap, and long episodes do not drift.
+        self._step.store(self, **factors)
+
+    def default_state(self, batch_size: int, device: torch.device | str | None = None) -> torch.Tensor:
+        """Zero state x (B, H, N/2), complex128 (one mode of each conjugate pair)."""
+        return torch.zeros(batch_size, self.H, self.N // 2, dtype=torch.complex128, device=device)
+
+    @torch.no_grad()
+    def step(self, u: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One bilinear step in O(H·N). Returns (y = C x_t (B, H), x_t (B, H, N/2))."""
+        if not self._step.fresh(self):  # never set up, or a parameter changed since: stale matrices are wrong
+            self.setup_step()
+        m = self._step.tensors
+        q = 2 * torch.einsum("hn,bhn->bh", m["Pc"], state).real  # (B, H) P* x
+        y = m["E"] * state - m["halfP"] * q[..., None]  # (B, H, N/2) (I + Δ/2 A) x
+        z = m["Dg"] * y  # (B, H, N/2)
+        w = 2 * torch.einsum("hn,bhn->bh", m["Pc"], z).real  # (B, H)
+        x = z - m["DPcoef"] * w[..., None] + m["dB"] * u[..., None].to(z.dtype)  # (B, H, N/2)
+        return 2 * torch.einsum("hn,bhn->bh", m["dC"], x).real, x

@@ -1,0 +1,113 @@
+"""S4Layer: an SSM kernel applied as a causal FFT convolution, plus the D skip term, and its recurrence."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .ssm_kernel_diag import S4DKernel
+from .ssm_kernel_dplr import S4DPLRKernel
+
+MODES = ("dplr", "diag")
+INITS = {"dplr": ("legs",), "diag": ("lin", "inv", "legs")}
+
+
+class S4Layer(nn.Module):
+    """y = K * u + D u per channel, K from an S4 kernel (`mode="dplr"`: S4, `"diag"`: S4D).
+
+    Causal unless `bidirectional=True`, which adds a second kernel running backwards in time (as in
+    state-spaces/s4): then outputs see the future, and there is no recurrent `step`. Decision models must not
+    use it. `l_max` bounds the sequence length for dplr (its C̃ is tied to it); diag has no bound.
+    """
+
+    def __init__(
+        self,
+        d_model: int,
+        d_state: int = 64,
+        mode: str = "diag",
+        init: str = "legs",
+        dt_min: float = 1e-3,
+        dt_max: float = 1e-1,
+        l_max: int = 1024,
+        lr: float = 1e-3,
+        bidirectional: bool = False,
+    ):
+        super().__init__()
+        if d_model < 1:
+            raise ValueError(f"S4Layer: d_model must be >= 1, got {d_model}")
+        if d_state < 2 or d_state % 2:
+            raise ValueError(
+                f"S4Layer: d_state={d_state} must be a positive even number (conjugate-pair modes)"
+            )
+        if mode not in MODES:
+            raise ValueError(f"S4Layer: unknown mode {mode!r}, choose one of {MODES}")
+        if init not in INITS[mode]:
+            raise ValueError(f"S4Layer: mode {mode!r} supports init in {INITS[mode]}, got {init!r}")
+        if not 0 < dt_min < dt_max:
+            raise ValueError(f"S4Layer: need 0 < dt_min < dt_max, got dt_min={dt_min}, dt_max={dt_max}")
+        self.d_model, self.d_state, self.mode, self.bidirectional = d_model, d_state, mode, bidirectional
+        channels = (
+            2 * d_model if bidirectional else d_model
+        )  # the backward kernel's channels follow the forward ones
+        common = {
+            "d_model": channels,
+            "d_state": d_state,
+            "init": init,
+            "dt_min": dt_min,
+            "dt_max": dt_max,
+            "lr": lr,
+        }
+        self.kernel = S4DPLRKernel(l_max=l_max, **common) if mode == "dplr" else S4DKernel(**common)
+        self.D = nn.Parameter(torch.randn(d_model))  # (H,)
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        """u (B, L, H) -> y (B, L, H), same dtype as u (the convolution runs in float32)."""
+        if u.dim() != 3 or u.shape[-1] != self.d_model:
+            raise ValueError(
+                f"S4Layer: input must be (batch, length, d_model={self.d_model}), got {tuple(u.shape)}"
+            )
+        L = u.shape[1]
+        k = self.kernel(L)  # (H, L) or (2H, L)
+        if self.bidirectional:
+            k_fwd, k_bwd = k[: self.d_model], k[self.d_model :]  # (H, L) each
+            # The backward taps sit at the end of the 2L circle: tap l reaches u_{t+l+1}, strictly the future.
+            k = F.pad(k_fwd, (0, L)) + F.pad(k_bwd.flip(-1), (L, 0))  # (H, 2L)
+        x = u.transpose(1, 2).float()  # (B, H, L)
+        # n = 2L: zero padding turns the circular FFT convolution into a linear (causal) one.
+        k_f = torch.fft.rfft(k, n=2 * L)  # (H, L+1)
+        x_f = torch.fft.rfft(x, n=2 * L)  # (B, H, L+1)
+        y = torch.fft.irfft(x_f * k_f, n=2 * L)[..., :L]  # (B, H, L)
+        y = y + x * self.D[:, None]  # (B, H, L)
+        return y.transpose(1, 2).to(u.dtype)  # (B, L, H)
+
+    # ------------------------------------------------------------------ recurrence
+    def _check_recurrent(self) -> None:
+        if self.bidirectional:
+            raise ValueError("S4Layer: a bidirectional layer sees the future and has no recurrent step")
+
+    def setup_step(self) -> None:
+        """Discretise the kernel once for `step` (also done automatically when parameters changed)."""
+        self._check_recurrent()
+        self.kernel.setup_step()
+
+    def default_state(self, batch_size: int, device: torch.device | str | None = None) -> torch.Tensor:
+        """Zero recurrent state (B, H, N/2), complex128."""
+        self._check_recurrent()
+        return self.kernel.default_state(batch_size, device)
+
+    def step(self, u: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One token u (B, H) -> (y (B, H), new state); equals `forward` position by position."""
+        self._check_recurrent()
+        if u.dim() != 2 or u.shape[-1] != self.d_model:
+            raise ValueError(
+                f"S4Layer.step: input must be (batch, d_model={self.d_model}), got {tuple(u.shape)}"
+            )
+        if state.shape != (u.shape[0], self.d_model, self.d_state // 2):
+            raise ValueError(
+                f"S4Layer.step: state must be {(u.shape[0], self.d_model, self.d_state // 2)} "
+                f"(from default_state), got {tuple(state.shape)}"
+            )
+        x = u.float()  # (B, H)
+        y, state = self.kernel.step(x, state)  # (B, H), (B, H, N/2)
+        return (y + x * self.D.detach()).to(u.dtype), state
