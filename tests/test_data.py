@@ -400,6 +400,16 @@ def test_bad_files_and_arguments_raise_clear_errors(tmp_path, hopper):
     with pytest.raises(ValueError, match=r"nan.parquet: episode 1, field 'observations': .*NaN"):
         from_hub(str(tmp_path / "nan.parquet"))
 
+    ragged = {
+        "observations": [[[0.0, 1.0]], [[0.0, 1.0], [1.0]]],
+        "actions": [[[0.0]], [[0.0], [1.0]]],
+        "rewards": [[0.0], [0.0, 1.0]],
+        "dones": [[1], [0, 1]],
+    }
+    datasets.Dataset.from_dict(ragged).to_parquet(tmp_path / "ragged.parquet")
+    with pytest.raises(ValueError, match=r"ragged.parquet: episode 1, field 'observations': ragged steps"):
+        from_hub(str(tmp_path / "ragged.parquet"))
+
     with pytest.raises(FileNotFoundError, match="not found locally"):
         from_minari("hf_s4dm/hopper/nothing-v0")
     with pytest.raises(ValueError, match="goal-conditioned"):

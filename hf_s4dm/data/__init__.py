@@ -7,6 +7,7 @@ from .collator import BATCH_KEYS, DecisionTrajectoryCollator, discounted_returns
 from .collect import collect, make_policy, make_recording_env, register_policy
 from .episodes import episode_features, episodes_to_dataset, get_metadata, set_metadata
 from .hub_source import HUB_COLUMNS, from_hub
+from .iteration import iter_episodes
 from .load import load_episodes
 from .minari_source import from_minari, open_minari
 from .segments import TrajectorySegments
@@ -26,6 +27,7 @@ __all__ = [
     "from_hub",
     "from_minari",
     "get_metadata",
+    "iter_episodes",
     "load_episodes",
     "make_policy",
     "make_recording_env",

@@ -22,8 +22,9 @@ import numpy as np
 import torch
 
 from .episodes import get_metadata
+from .iteration import iter_episodes
 from .segments import Sampling, TrajectorySegments
-from .validation import validate_episodes
+from .validation import STEP_FIELDS, validate_episode
 
 STATE_STD_EPS = 1e-6
 ACTION_PAD = -10.0
@@ -98,17 +99,23 @@ class DecisionTrajectoryCollator:
             )
         metadata = get_metadata(episodes)
         source = metadata.get("source", "episodes")
-        rows = episodes.with_format("numpy")
-        _, self.state_dim, self.act_dim = validate_episodes(rows, source=source)
-
         # Everything a batch needs, flattened once over all steps: a batch is then a gather (B, K) -> (B, K, d).
+        # One pass: validation hands back the checked float32 arrays.
         observations, actions, rewards, returns_to_go, lengths = [], [], [], [], []
-        for row in rows:
-            observations.append(np.asarray(row["observations"], dtype=np.float32))
-            actions.append(np.asarray(row["actions"], dtype=np.float32))
-            rewards.append(np.asarray(row["rewards"], dtype=np.float32))
-            returns_to_go.append(discounted_returns_to_go(row["rewards"], gamma))
-            lengths.append(len(row["rewards"]))
+        state_dim = act_dim = None
+        for index, row in enumerate(iter_episodes(episodes, STEP_FIELDS)):
+            arrays = validate_episode(index, row, state_dim, act_dim, source=source)
+            state_dim, act_dim = arrays["observations"].shape[1], arrays["actions"].shape[1]
+            observations.append(arrays["observations"])
+            actions.append(arrays["actions"])
+            rewards.append(arrays["rewards"])
+            returns_to_go.append(discounted_returns_to_go(arrays["rewards"], gamma))
+            lengths.append(len(arrays["rewards"]))
+        if not lengths:
+            raise ValueError(
+                f"DecisionTrajectoryCollator: {source} has no episodes; collect or load some first"
+            )
+        self.state_dim, self.act_dim = state_dim, act_dim
         states = np.concatenate(observations)  # (N, state_dim)
         if state_mean is None or state_std is None:
             mean = states.mean(0, dtype=np.float64)  # (state_dim,)

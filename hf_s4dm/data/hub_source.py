@@ -14,6 +14,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .episodes import episodes_to_dataset
+from .iteration import iter_episodes
 
 HUB_COLUMNS = ("observations", "actions", "rewards", "dones")
 # datasets' packaged builders for local copies of the hub files, by file suffix.
@@ -79,7 +80,10 @@ def from_hub(
 
     def rows():
         for row in tqdm(
-            loaded.with_format("numpy"), total=len(loaded), desc=f"from_hub {path}", disable=not progress
+            iter_episodes(loaded, HUB_COLUMNS),
+            total=len(loaded),
+            desc=f"from_hub {path}",
+            disable=not progress,
         ):
             dones = row["dones"]
             if dones is None or np.asarray(dones).dtype == object or len(dones) == 0:

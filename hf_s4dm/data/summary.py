@@ -12,7 +12,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import datasets
 import numpy as np
+
+from .iteration import iter_episodes
 
 
 @dataclass(frozen=True)
@@ -67,8 +70,10 @@ def summarize(episodes: Iterable[Mapping[str, Any]]) -> DatasetSummary:
     episodes per policy, and the per-dimension state mean and std over all steps. Raises ValueError when there
     are no episodes.
     """
-    if hasattr(episodes, "with_format"):
-        episodes = episodes.with_format("numpy")
+    if isinstance(episodes, datasets.Dataset):
+        episodes = iter_episodes(
+            episodes, ("observations", "actions", "rewards", "terminations", "truncations", "policy")
+        )
     returns, lengths, policies = [], [], Counter()
     ends = Counter()
     state_sum = state_sq = None
