@@ -140,6 +140,25 @@ def test_fetch_dicts_are_flattened_and_rewards_relabelled(fetch):
     assert get_metadata(dense)["reward_type"] == "dense"
 
 
+def test_collect_mixture_of_random_and_scripted_expert(minari_root):
+    # Seed 001's 90/10 datasets mix random and expert episodes; the mixture records which acted in each.
+    pytest.importorskip("hf_s4dm.envs.experts")
+    collect(
+        "FetchPush-v4",
+        "random:0.5,expert:0.5",
+        n_episodes=4,
+        dataset_id="hf_s4dm/fetchpush/mix-v0",
+        seed=0,
+        progress=False,
+    )
+    ds = from_minari("hf_s4dm/fetchpush/mix-v0", reward_type="dense", progress=False)
+    returns = {}
+    for name, rewards in zip(ds["policy"], ds.with_format("numpy")["rewards"]):
+        returns.setdefault(name, []).append(float(rewards.sum()))
+    assert set(returns) == {"random", "expert-fetchpush"}
+    assert np.mean(returns["expert-fetchpush"]) > np.mean(returns["random"])  # the expert pushes to the goal
+
+
 @pytest.mark.parametrize("which", ["hopper", "fetch"])
 def test_collated_batch_runs_through_decision_transformer(which, request):
     request.getfixturevalue(which)
@@ -418,8 +437,8 @@ def test_bad_files_and_arguments_raise_clear_errors(tmp_path, hopper):
         collect("Hopper-v5", "random", n_episodes=1, dataset_id=HOPPER_ID)
     with pytest.raises(ValueError, match="n_episodes must be a positive integer"):
         collect("Hopper-v5", "random", n_episodes=0, dataset_id="hf_s4dm/hopper/none-v0")
-    with pytest.raises(ValueError, match="unknown policy 'expert'"):
-        collect("Hopper-v5", "random:0.9,expert:0.1", n_episodes=1, dataset_id="hf_s4dm/hopper/none-v0")
+    with pytest.raises(ValueError, match="unknown policy 'oracle'"):
+        collect("Hopper-v5", "random:0.9,oracle:0.1", n_episodes=1, dataset_id="hf_s4dm/hopper/none-v0")
 
     ds = hand_dataset()
     for kwargs, pattern in [

@@ -29,8 +29,21 @@ from ..envs.policies import MixturePolicy, Policy, RandomPolicy
 
 PolicyFactory = Callable[[gym.Env, "int | None"], Policy]
 
-# Name -> factory(env, seed). Later layers (scripted experts, trained models) add theirs with register_policy.
-_POLICIES: dict[str, PolicyFactory] = {"random": lambda env, seed: RandomPolicy(env.action_space, seed)}
+
+def _random(env: gym.Env, seed: int | None) -> Policy:
+    return RandomPolicy(env.action_space, seed)
+
+
+def _scripted_expert(env: gym.Env, seed: int | None) -> Policy:
+    try:
+        from ..envs.experts import get_expert  # the envs layer's scripted Fetch experts (seed 001's "expert")
+    except ImportError as err:
+        raise ValueError(f"policy 'expert' needs hf_s4dm.envs.experts, which did not import: {err}") from None
+    return get_expert(env.spec.id)
+
+
+# Name -> factory(env, seed). Later layers (behaviour policies, trained models) add theirs with register_policy.
+_POLICIES: dict[str, PolicyFactory] = {"random": _random, "expert": _scripted_expert}
 
 
 def register_policy(name: str, factory: PolicyFactory) -> None:
