@@ -33,7 +33,9 @@ def _info(args: argparse.Namespace) -> int:
     from .load import load_episodes
     from .summary import summarize
 
-    episodes = load_episodes(args.path_or_id, name=args.name, progress=not args.quiet)
+    episodes = load_episodes(
+        args.path_or_id, name=args.name, reward_type=args.reward_type, progress=not args.quiet
+    )
     summary = summarize(episodes)
     metadata = get_metadata(episodes)
     if args.json:
@@ -68,6 +70,12 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "path_or_id", help="saved episode dataset, Minari id or folder, D4RL-layout file, hub id"
     )
     info.add_argument("--name", default=None, help="hub config, e.g. hopper-medium-v2")
+    info.add_argument(
+        "--reward-type",
+        choices=("dense", "sparse"),
+        default=None,
+        help="relabel Minari Fetch rewards (dense = -goal distance, seed 001); default: as recorded",
+    )
     info.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     info.add_argument("--quiet", action="store_true", help="no progress bar")
     info.set_defaults(func=_info)

@@ -6,26 +6,37 @@ from pathlib import Path
 
 import datasets
 
+from ..envs.fetch import RewardType
 from .hub_source import LOCAL_BUILDERS, from_hub
 from .minari_source import from_minari
 
 
-def load_episodes(path_or_id: str, name: str | None = None, progress: bool = True) -> datasets.Dataset:
+def load_episodes(
+    path_or_id: str, name: str | None = None, reward_type: RewardType | None = None, progress: bool = True
+) -> datasets.Dataset:
     """The episode dataset behind `path_or_id`.
 
     In order: a folder written by `Dataset.save_to_disk` (an episode dataset, loaded as is); a Minari dataset
     folder; a local parquet/arrow/json file in the D4RL v2 layout (`from_hub`); a local Minari id; a hub id
-    (`from_hub(path_or_id, name)`). Returns the episode dataset; raises FileNotFoundError when nothing matches.
+    (`from_hub(path_or_id, name)`). `reward_type` relabels Minari goal-conditioned data (see `from_minari`). Returns the episode dataset; raises FileNotFoundError when nothing matches.
     """
     path = Path(path_or_id)
     if (path / "dataset_info.json").is_file() and (path / "state.json").is_file():
+        if reward_type is not None:
+            raise ValueError(
+                f"{path_or_id}: reward_type applies to Minari datasets, this is a saved episode dataset"
+            )
         return datasets.load_from_disk(str(path))
     if (path / "data" / "metadata.json").is_file() or (path / "metadata.json").is_file():
-        return from_minari(path, progress=progress)
+        return from_minari(path, reward_type=reward_type, progress=progress)
     if path.is_file() or path.suffix in LOCAL_BUILDERS:
+        if reward_type is not None:
+            raise ValueError(
+                f"{path_or_id}: reward_type applies to Minari datasets, not to D4RL-layout files"
+            )
         return from_hub(str(path), name, progress=progress)
     try:
-        return from_minari(path_or_id, progress=progress)
+        return from_minari(path_or_id, reward_type=reward_type, progress=progress)
     except FileNotFoundError as minari_error:
         if path_or_id.count("/") != 1:
             raise
