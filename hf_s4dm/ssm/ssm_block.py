@@ -75,8 +75,12 @@ class S4Block(nn.Module):
         """Zero recurrent state of the S4 layer (B, H, N/2), complex128."""
         return self.layer.default_state(batch_size, device)
 
+    @torch.no_grad()
     def step(self, x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One token x (B, H) -> (y (B, H), new state); equals `forward` position by position in eval mode."""
+        """One token x (B, H) -> (y (B, H), new state); equals `forward` position by position in eval mode.
+
+        Inference only (no autograd). Call `eval()` first: dropout would otherwise act on single tokens.
+        """
         z = self.norm(x) if self.prenorm else x  # (B, H)
         y, state = self.layer.step(z, state)  # (B, H)
         return self._after_ssm(y, x), state

@@ -1,7 +1,8 @@
 """SSM initialisations: HiPPO-LegS in normal-plus-low-rank form, the S4D diagonal inits, and the step size Δ.
 
 Everything here runs once at construction. The HiPPO algebra is done on the CPU in float64 whatever the
-default device is (a model built on the meta device by `from_pretrained` must not need linalg kernels there).
+default device is (a model built on the meta device by `from_pretrained` must not need linalg kernels there);
+`on_default_device` then moves the result where the module is being built.
 """
 
 from __future__ import annotations
@@ -9,6 +10,11 @@ from __future__ import annotations
 import math
 
 import torch
+
+
+def on_default_device(t: torch.Tensor) -> torch.Tensor:
+    """t moved to the current default device (e.g. meta inside `with torch.device("meta")`)."""
+    return t.to(torch.empty(0).device)
 
 
 def hippo_legs(N: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -31,7 +37,7 @@ def nplr_legs(N: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.T
     if N % 2:
         raise ValueError(f"d_state={N} must be even: the SSM modes come in complex-conjugate pairs")
     A, B = hippo_legs(N)
-    P = torch.sqrt(torch.arange(N, dtype=torch.float64) + 0.5)  # (N,) rank-1 correction of LegS
+    P = torch.sqrt(torch.arange(N, dtype=torch.float64, device="cpu") + 0.5)  # (N,) rank-1 correction of LegS
     AP = A + P[:, None] * P[None, :]  # (N, N) = -1/2 I + skew-symmetric
     # The normal part is -1/2 I plus a skew-symmetric S: diagonalise S through the Hermitian -iS with eigh,
     # which is exact in real arithmetic where eig on AP would be ill-conditioned.
@@ -59,7 +65,7 @@ def diag_init(N: int, init: str) -> tuple[torch.Tensor, torch.Tensor]:
     """
     if N % 2:
         raise ValueError(f"d_state={N} must be even: the SSM modes come in complex-conjugate pairs")
-    n = torch.arange(N // 2, dtype=torch.float64)
+    n = torch.arange(N // 2, dtype=torch.float64, device="cpu")
     if init == "legs":
         Lam, _, B, _ = nplr_legs(N)
         return Lam, B
@@ -69,7 +75,9 @@ def diag_init(N: int, init: str) -> tuple[torch.Tensor, torch.Tensor]:
         imag = N / math.pi * (N / (2 * n + 1) - 1)
     else:
         raise ValueError(f"unknown diag init {init!r}: choose one of 'lin', 'inv', 'legs'")
-    return torch.complex(-0.5 * torch.ones_like(n), imag), torch.ones(N // 2, dtype=torch.complex128)
+    return torch.complex(-0.5 * torch.ones_like(n), imag), torch.ones(
+        N // 2, dtype=torch.complex128, device="cpu"
+    )
 
 
 def init_log_dt(H: int, dt_min: float, dt_max: float) -> torch.Tensor:

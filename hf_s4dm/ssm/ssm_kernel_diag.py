@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from .ssm_init import diag_init, init_log_dt
+from .ssm_init import diag_init, init_log_dt, on_default_device
 from .ssm_optim import register_ssm_parameter
 from .ssm_step_cache import StepCache
 
@@ -32,7 +32,7 @@ class S4DKernel(nn.Module):
         super().__init__()
         H, N = d_model, d_state
         self.H, self.N = H, N
-        A, B = diag_init(N, init)  # (N/2,) each, complex128 on the CPU
+        A, B = (on_default_device(t) for t in diag_init(N, init))  # (N/2,) each, complex128
         register_ssm_parameter(self, "log_dt", init_log_dt(H, dt_min, dt_max), lr)  # (H,)
         register_ssm_parameter(self, "log_A_real", torch.log(-A.real).float().repeat(H, 1), lr)  # (H, N/2)
         register_ssm_parameter(self, "A_imag", A.imag.float().repeat(H, 1), lr)  # (H, N/2)

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .ssm_cauchy import cauchy_conj
-from .ssm_init import init_log_dt, nplr_legs
+from .ssm_init import init_log_dt, nplr_legs, on_default_device
 from .ssm_optim import register_ssm_parameter
 from .ssm_step_cache import StepCache
 
@@ -46,7 +46,7 @@ class S4DPLRKernel(nn.Module):
             raise ValueError(f"S4DPLRKernel: l_max must be >= 1, got {l_max}")
         H, N = d_model, d_state
         self.H, self.N, self.l_max = H, N, int(l_max)
-        Lam, P, B, _ = nplr_legs(N)  # (N/2,) each, complex128 on the CPU
+        Lam, P, B = (on_default_device(t) for t in nplr_legs(N)[:3])  # (N/2,) each, complex128
 
         def per_channel(z: torch.Tensor) -> torch.Tensor:
             return torch.view_as_real(z.to(torch.complex64)).repeat(H, 1, 1)  # (H, N/2, 2)

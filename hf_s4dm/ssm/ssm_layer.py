@@ -96,8 +96,9 @@ class S4Layer(nn.Module):
         self._check_recurrent()
         return self.kernel.default_state(batch_size, device)
 
+    @torch.no_grad()
     def step(self, u: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One token u (B, H) -> (y (B, H), new state); equals `forward` position by position."""
+        """One token u (B, H) -> (y (B, H), new state); equals `forward` position by position. Inference only."""
         self._check_recurrent()
         if u.dim() != 2 or u.shape[-1] != self.d_model:
             raise ValueError(
@@ -110,4 +111,4 @@ class S4Layer(nn.Module):
             )
         x = u.float()  # (B, H)
         y, state = self.kernel.step(x, state)  # (B, H), (B, H, N/2)
-        return (y + x * self.D.detach()).to(u.dtype), state
+        return (y + x * self.D).to(u.dtype), state
