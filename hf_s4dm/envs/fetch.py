@@ -29,7 +29,9 @@ def goal_distance(achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.nda
     return np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
 
 
-def goal_reward(achieved_goal: np.ndarray, desired_goal: np.ndarray, reward_type: RewardType = "dense") -> np.ndarray:
+def goal_reward(
+    achieved_goal: np.ndarray, desired_goal: np.ndarray, reward_type: RewardType = "dense"
+) -> np.ndarray:
     """Seed 001's dense reward (minus the goal distance) or the sparse −1/0 reward, element-wise over batches."""
     d = goal_distance(achieved_goal, desired_goal)
     if reward_type == "dense":
@@ -53,7 +55,9 @@ class FlattenGoalObservation(gym.ObservationWrapper):
     def __init__(self, env: gym.Env, reward_type: RewardType = "dense") -> None:
         super().__init__(env)
         if not isinstance(env.observation_space, gym.spaces.Dict):
-            raise ValueError(f"{env.spec.id if env.spec else env}: expected a Dict observation space for Fetch")
+            raise ValueError(
+                f"{env.spec.id if env.spec else env}: expected a Dict observation space for Fetch"
+            )
         goal_reward(np.zeros(3), np.zeros(3), reward_type)  # validates reward_type before any episode
         self.reward_type = reward_type
         dim = sum(int(np.prod(env.observation_space[k].shape)) for k in GOAL_KEYS)

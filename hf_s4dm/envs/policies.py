@@ -54,7 +54,9 @@ class MixturePolicy:
             )
         w = np.asarray(weights, dtype=np.float64)
         if np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
-            raise ValueError(f"MixturePolicy weights must be finite, non-negative and not all zero, got {list(weights)}")
+            raise ValueError(
+                f"MixturePolicy weights must be finite, non-negative and not all zero, got {list(weights)}"
+            )
         self.policies = list(policies)
         self.weights = w / w.sum()
         self.rng = np.random.default_rng(seed)
