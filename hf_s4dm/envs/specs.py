@@ -113,7 +113,7 @@ _SPECS: tuple[EnvSpec, ...] = (
     # Fetch targets from the scripted experts' means over seeds 0..99 (dense / sparse), rounded up.
     _fetch("FetchReach-v4", "fetchreach", 10, -0.25, -1.0),
     _fetch("FetchPush-v4", "fetchpush", 25, -3.0, -15.0),
-    _fetch("FetchPickAndPlace-v4", "fetchpickandplace", 25, -3.0, -13.0),
+    _fetch("FetchPickAndPlace-v4", "fetchpickandplace", 25, -3.0, -12.0),
     _fetch("FetchSlide-v4", "fetchslide", 25, -8.0, -30.0),
 )
 _BY_KEY: dict[str, EnvSpec] = {}
