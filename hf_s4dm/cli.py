@@ -16,7 +16,8 @@ _COMMAND_MODULES = (
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="hf-s4dm", description="S4DM, Decision Transformer and BC for offline RL in the transformers ecosystem"
+        prog="hf-s4dm",
+        description="S4DM, Decision Transformer and BC for offline RL in the transformers ecosystem",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in _COMMAND_MODULES:

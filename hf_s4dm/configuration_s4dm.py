@@ -78,7 +78,15 @@ class S4DecisionConfig(PreTrainedConfig):
         def bad(field: str, why: str) -> ValueError:
             return ValueError(f"S4DecisionConfig.{field}={getattr(self, field)!r}: {why}")
 
-        for field in ("state_dim", "act_dim", "hidden_size", "n_layer", "d_state", "max_ep_len", "max_length"):
+        for field in (
+            "state_dim",
+            "act_dim",
+            "hidden_size",
+            "n_layer",
+            "d_state",
+            "max_ep_len",
+            "max_length",
+        ):
             if getattr(self, field) <= 0:
                 raise bad(field, "must be a positive integer")
         if self.mode not in MODES:
@@ -96,7 +104,9 @@ class S4DecisionConfig(PreTrainedConfig):
         if not 0.0 < self.dt_min < self.dt_max:
             raise bad("dt_min", f"need 0 < dt_min < dt_max (dt_max={self.dt_max})")
         if self.bidirectional:
-            raise bad("bidirectional", "S4DecisionModel needs a causal kernel; a bidirectional one leaks the future")
+            raise bad(
+                "bidirectional", "S4DecisionModel needs a causal kernel; a bidirectional one leaks the future"
+            )
         if self.ssm_lr <= 0:
             raise bad("ssm_lr", "must be positive")
         if self.return_scale <= 0:

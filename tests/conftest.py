@@ -6,3 +6,10 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+# Tests run many tiny tensor ops (recurrent steps, short rollouts): one intra-op thread avoids OpenMP
+# synchronisation costs that dominate at that size, and keeps timings stable on a shared 2-core machine.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+import torch  # noqa: E402
+
+torch.set_num_threads(1)

@@ -1,0 +1,64 @@
+"""`hf-s4dm demo`: build an (untrained) S4DM and drive a real MuJoCo episode with recurrent `step` calls."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+
+def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mode: str = "dplr") -> dict:
+    """One episode; returns steps, episode return and mean milliseconds per `step` call."""
+    from . import S4DecisionConfig, S4DecisionModel
+
+    env = gym.make(env_id, max_episode_steps=max_steps)
+    state_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    torch.manual_seed(seed)
+    config = S4DecisionConfig(state_dim=state_dim, act_dim=act_dim, mode=mode, init="legs")
+    model = S4DecisionModel(config).eval()
+    obs, _ = env.reset(seed=seed)
+    target = torch.tensor([[3600.0 / 1000.0]])  # DT's Hopper target return, divided by the return scale
+    cache, action, total, t, elapsed = None, None, 0.0, 0, 0.0
+    with tqdm(total=max_steps, desc=f"S4DM step() in {env_id}", unit="step") as bar:
+        while True:
+            start = time.perf_counter()
+            action, cache = model.step(
+                torch.as_tensor(obs, dtype=torch.float32)[None],
+                target,
+                torch.tensor([t]),
+                prev_actions=action,
+                cache=cache,
+            )
+            elapsed += time.perf_counter() - start
+            obs, reward, terminated, truncated, _ = env.step(action[0].numpy().astype(np.float64))
+            total += float(reward)
+            target = target - float(reward) / 1000.0
+            t += 1
+            bar.update(1)
+            if terminated or truncated:
+                break
+    env.close()
+    return {"env_id": env_id, "steps": t, "return": total, "ms_per_step": 1000.0 * elapsed / t}
+
+
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "demo", help="drive a real MuJoCo episode with an untrained S4DM's recurrent step()"
+    )
+    p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--max-steps", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mode", choices=("dplr", "diag"), default="dplr")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    r = run_demo(args.env, args.max_steps, args.seed, args.mode)
+    print(
+        f"{r['env_id']}: {r['steps']} steps, return {r['return']:.1f}, {r['ms_per_step']:.3f} ms per step() call"
+    )
+    return 0
