@@ -1,0 +1,434 @@
+"""Train S4DM, the stock Decision Transformer or BC on an offline-RL dataset with the Hugging Face Trainer.
+
+    accelerate launch examples/train.py                          # embedded default: S4DM on a small Hopper set
+    accelerate launch examples/train.py --model_type dt --dataset hf_s4dm/hopper/medium-small-v0
+    accelerate launch --multi_gpu --num_processes 2 examples/train.py --max_steps 200   # 2 CPU processes
+    python examples/train.py --help
+
+With no `--dataset`, a small Hopper-v5 dataset is collected on first use from the real simulator (with the
+shipped medium behaviour policy) into the Minari datasets folder, then reused. `--dataset` takes a local
+Minari id or folder, a `save_to_disk` episode dataset, a D4RL-layout parquet/arrow file, or a hub id
+(`--dataset edbeeching/decision_transformer_gym_replay --dataset_config hopper-medium-v2`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+
+import torch
+import transformers
+from transformers import (
+    AutoModel,
+    DecisionTransformerConfig,
+    DecisionTransformerModel,
+    HfArgumentParser,
+    TrainingArguments,
+    set_seed,
+)
+from transformers.trainer_utils import get_last_checkpoint
+
+import hf_s4dm  # noqa: F401  (registers the Auto classes)
+from hf_s4dm import S4DecisionConfig, S4DecisionModel
+from hf_s4dm.configuration_bc import BehaviorCloningConfig
+from hf_s4dm.data import DecisionTrajectoryCollator, collect, get_metadata, load_episodes, summarize
+from hf_s4dm.envs.specs import get_spec
+from hf_s4dm.training import DecisionTrainer, JsonLogCallback
+
+logger = logging.getLogger("hf_s4dm.train")
+
+MODEL_TYPES = ("s4dm", "dt", "bc")
+DEFAULT_DATASET = "hf_s4dm/hopper/medium-small-v0"
+
+
+@dataclass
+class ModelArguments:
+    """Which model, and its size. Fields left at None take the model's own default (seed 000 / DT reference)."""
+
+    model_type: str = field(
+        default="s4dm", metadata={"help": "s4dm | dt (transformers.DecisionTransformerModel) | bc"}
+    )
+    hidden_size: int = field(default=128, metadata={"help": "embedding width (DT reference: 128)"})
+    n_layer: int = field(default=3, metadata={"help": "S4 blocks / GPT-2 blocks / MLP hidden layers"})
+    d_state: int = field(default=64, metadata={"help": "S4DM: SSM state size N (seed 000 grid: 128, 256)"})
+    mode: str = field(default="dplr", metadata={"help": "S4DM: dplr (S4, HiPPO-LegS) | diag (S4D)"})
+    init: str = field(default="legs", metadata={"help": "S4DM: A init; legs, or lin | inv for diag"})
+    token_layout: str = field(default="interleaved", metadata={"help": "S4DM: interleaved (R, s, a) | fused"})
+    n_head: int = field(default=1, metadata={"help": "DT: attention heads (DT reference: 1)"})
+    context_steps: int = field(default=1, metadata={"help": "BC: number of past states the MLP sees"})
+    dropout: float | None = field(
+        default=None, metadata={"help": "default: 0.2 for S4DM (seed 000), 0.1 else"}
+    )
+    seed_preset: bool = field(
+        default=False, metadata={"help": "S4DM: seed 000's best grid point (N=256, 16 layers)"}
+    )
+
+
+@dataclass
+class DataArguments:
+    dataset: str | None = field(
+        default=None, metadata={"help": f"dataset path or id (default: {DEFAULT_DATASET})"}
+    )
+    dataset_config: str | None = field(default=None, metadata={"help": "hub config, e.g. hopper-medium-v2"})
+    env_id: str | None = field(
+        default=None, metadata={"help": "environment (default: from the dataset metadata)"}
+    )
+    reward_type: str | None = field(default=None, metadata={"help": "Fetch: relabel rewards dense | sparse"})
+    context_length: int = field(
+        default=20, metadata={"help": "K steps per segment; 0 = whole episodes (S4DM)"}
+    )
+    padding_side: str = field(default="left", metadata={"help": "left (DT reference) | right"})
+    sampling: str = field(default="length", metadata={"help": "episodes drawn ∝ length | uniform"})
+    return_scale: float | None = field(
+        default=None, metadata={"help": "returns-to-go divisor (default: env spec)"}
+    )
+    gamma: float = field(default=1.0, metadata={"help": "discount of the returns-to-go (1 = undiscounted)"})
+    validation_episodes: float = field(
+        default=0.05, metadata={"help": "fraction of episodes held out for eval loss"}
+    )
+    default_dataset_episodes: int = field(
+        default=40, metadata={"help": "size of the embedded default dataset"}
+    )
+    trace_segments: str | None = field(
+        default=None, metadata={"help": "append each rank's (episode, start) here"}
+    )
+
+
+@dataclass
+class EvalArguments:
+    eval_episodes: int = field(
+        default=10, metadata={"help": "episodes per target and evaluation (seed 000: 10)"}
+    )
+    eval_target_returns: str | None = field(
+        default=None, metadata={"help": "comma-separated; default: high,low"}
+    )
+    eval_context: str = field(default="auto", metadata={"help": "auto | recurrent | K (window of K steps)"})
+    eval_max_episode_steps: int | None = field(default=None, metadata={"help": "default: the env's horizon"})
+    eval_seed: int = field(default=10_000, metadata={"help": "episode i of an evaluation uses eval_seed + i"})
+
+
+@dataclass
+class OfflineRLTrainingArguments(TrainingArguments):
+    """`TrainingArguments` with the Decision Transformer reference defaults (DESIGN.md, "Training")."""
+
+    output_dir: str | None = field(default="runs/s4dm-hopper")
+    per_device_train_batch_size: int = field(default=64)
+    per_device_eval_batch_size: int = field(default=64)
+    learning_rate: float = field(default=1e-4)
+    weight_decay: float = field(default=1e-4)
+    max_grad_norm: float = field(default=0.25)
+    warmup_steps: float = field(default=0.1)  # a fraction of max_steps; DT reference: 10k of 100k steps
+    lr_scheduler_type: str = field(default="linear")
+    max_steps: int = field(default=1500)
+    logging_steps: float = field(default=50)
+    eval_strategy: str = field(default="steps")
+    eval_steps: float = field(default=500)
+    save_strategy: str = field(default="steps")
+    save_steps: float = field(default=500)
+    save_total_limit: int | None = field(default=2)
+    remove_unused_columns: bool = field(default=False)  # the collator reads {"episode", "start"} rows
+    overwrite_output_dir: bool = field(
+        default=False,
+        metadata={"help": "start over instead of resuming from the last checkpoint in output_dir"},
+    )
+    dataloader_num_workers: int = field(default=0)
+    # Without an accelerator, CPU data parallel (gloo, `accelerate launch --multi_gpu --num_processes 2`) only
+    # forms a process group when the Trainer is told it runs on the CPU.
+    use_cpu: bool = field(default=not (torch.cuda.is_available() or torch.backends.mps.is_available()))
+
+
+def parse_args(argv: list[str] | None = None):
+    parser = HfArgumentParser((ModelArguments, DataArguments, EvalArguments, OfflineRLTrainingArguments))
+    if argv is None and len(sys.argv) == 2 and sys.argv[1].endswith(".json"):
+        return parser.parse_json_file(json_file=os.path.abspath(sys.argv[1]))
+    return parser.parse_args_into_dataclasses(args=argv)
+
+
+def check_arguments(model_args: ModelArguments, data_args: DataArguments, eval_args: EvalArguments) -> None:
+    """Everything that can be wrong with the command line, before any data is read or model built."""
+    if model_args.model_type not in MODEL_TYPES:
+        raise ValueError(
+            f"--model_type {model_args.model_type!r} is unknown; choose one of {', '.join(MODEL_TYPES)}"
+        )
+    if data_args.context_length < 0:
+        raise ValueError(
+            f"--context_length must be >= 0 (0 = whole episodes), got {data_args.context_length}"
+        )
+    if data_args.context_length == 0 and model_args.model_type != "s4dm":
+        raise ValueError(
+            "--context_length 0 (whole episodes) is for S4DM; DT and BC train on K-step segments"
+        )
+    if not 0.0 <= data_args.validation_episodes < 1.0:
+        raise ValueError(
+            f"--validation_episodes is a fraction in [0, 1), got {data_args.validation_episodes}"
+        )
+    if data_args.env_id is not None:
+        get_spec(data_args.env_id)  # unknown env -> ValueError listing the known ones
+    if eval_args.eval_context not in ("auto", "recurrent") and not eval_args.eval_context.isdigit():
+        raise ValueError(
+            f"--eval_context must be auto, recurrent or an integer K, got {eval_args.eval_context!r}"
+        )
+    if eval_args.eval_context == "recurrent" and model_args.model_type == "dt":
+        raise ValueError(
+            "--eval_context recurrent: the Decision Transformer has no recurrent mode; use K (e.g. 20)"
+        )
+
+
+def ensure_default_dataset(n_episodes: int) -> str:
+    """The embedded default: Hopper-v5 episodes of the shipped medium behaviour policy, collected on first use."""
+    import minari
+
+    if DEFAULT_DATASET in minari.list_local_datasets():
+        return DEFAULT_DATASET
+    from hf_s4dm.envs.behavior import load_behavior_policy
+
+    logger.info(
+        "collecting the default dataset %s (%d Hopper-v5 episodes, first use only)",
+        DEFAULT_DATASET,
+        n_episodes,
+    )
+    policy = load_behavior_policy("Hopper-v5", "medium")
+    collect(
+        "Hopper-v5",
+        policy,
+        n_episodes=n_episodes,
+        dataset_id=DEFAULT_DATASET,
+        seed=0,
+        description="hf_s4dm embedded default: Hopper-v5, shipped SAC medium behaviour policy",
+    )
+    return DEFAULT_DATASET
+
+
+def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep_len: int, max_length: int):
+    """A fresh model of `model_type` sized for the data."""
+    common = {"state_dim": state_dim, "act_dim": act_dim, "max_ep_len": max_ep_len}
+    if model_args.model_type == "s4dm":
+        kwargs = dict(
+            common,
+            hidden_size=model_args.hidden_size,
+            n_layer=model_args.n_layer,
+            d_state=model_args.d_state,
+            mode=model_args.mode,
+            init=model_args.init,
+            token_layout=model_args.token_layout,
+            max_length=max_length,
+        )
+        if model_args.dropout is not None:
+            kwargs["dropout"] = model_args.dropout
+        config = (
+            S4DecisionConfig.seed_preset(**kwargs) if model_args.seed_preset else S4DecisionConfig(**kwargs)
+        )
+        return S4DecisionModel(config)
+    if model_args.model_type == "dt":
+        p = 0.1 if model_args.dropout is None else model_args.dropout
+        config = DecisionTransformerConfig(
+            **common,
+            hidden_size=model_args.hidden_size,
+            n_layer=model_args.n_layer,
+            n_head=model_args.n_head,
+            n_positions=max(1024, 3 * max_length),
+            resid_pdrop=p,
+            embd_pdrop=p,
+            attn_pdrop=p,
+        )
+        return DecisionTransformerModel(config)
+    config = BehaviorCloningConfig(
+        **common,
+        context_steps=model_args.context_steps,
+        dropout=0.1 if model_args.dropout is None else model_args.dropout,
+    )
+    return AutoModel.from_config(config)
+
+
+class TracingCollator:
+    """Wraps the collator to append each rank's (episode, start) rows to a file: an audit of what each
+    process trained on (used to check that data-parallel ranks see different segments)."""
+
+    def __init__(self, collator: DecisionTrajectoryCollator, path: str, rank: int) -> None:
+        self.collator, self.path, self.rank = collator, path, rank
+
+    def __call__(self, rows):
+        with open(self.path, "a", encoding="utf-8") as f:
+            for r in rows:
+                f.write(
+                    json.dumps({"rank": self.rank, "episode": int(r["episode"]), "start": int(r["start"])})
+                    + "\n"
+                )
+        return self.collator(rows)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    model_args, data_args, eval_args, training_args = parse_args(argv)
+    logging.basicConfig(
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        level=logging.INFO,
+        handlers=[logging.StreamHandler(sys.stdout)],
+    )
+    transformers.utils.logging.set_verbosity_warning()
+    check_arguments(model_args, data_args, eval_args)
+    set_seed(training_args.seed)
+
+    # ---------------------------------------------------------------- data
+    dataset_id = data_args.dataset
+    if dataset_id is None:
+        with training_args.main_process_first(desc="default dataset"):  # rank 0 collects, the others wait
+            dataset_id = ensure_default_dataset(data_args.default_dataset_episodes)
+    episodes = load_episodes(
+        dataset_id,
+        data_args.dataset_config,
+        reward_type=data_args.reward_type,
+        progress=training_args.process_index == 0,
+    )
+    summary = summarize(episodes)
+    logger.info("dataset %s: %s", dataset_id, summary)
+    env_id = data_args.env_id or get_metadata(episodes).get("env_id")
+    if env_id is None:
+        raise ValueError(f"{dataset_id}: the dataset names no environment; pass --env_id (e.g. Hopper-v5)")
+    spec = get_spec(env_id)
+    state_dim = len(episodes[0]["observations"][0])
+    act_dim = len(episodes[0]["actions"][0])
+    if (state_dim, act_dim) != (spec.state_dim, spec.act_dim):
+        raise ValueError(
+            f"{dataset_id}: episodes have state_dim={state_dim}, act_dim={act_dim} but {spec.env_id} has "
+            f"state_dim={spec.state_dim}, act_dim={spec.act_dim}; pass the matching --env_id"
+        )
+
+    n_val = int(round(len(episodes) * data_args.validation_episodes)) if len(episodes) > 1 else 0
+    n_val = min(
+        max(n_val, 1 if data_args.validation_episodes > 0 and len(episodes) > 1 else 0), len(episodes) - 1
+    )
+    split = (
+        episodes.train_test_split(test_size=n_val, seed=training_args.seed, shuffle=True) if n_val else None
+    )
+    train_episodes = split["train"] if split else episodes
+    K = data_args.context_length or None
+    longest = max(len(r) for r in train_episodes["rewards"])
+    max_ep_len = max(spec.max_episode_steps, longest)
+    collator_kwargs = dict(
+        padding_side=data_args.padding_side,
+        gamma=data_args.gamma,
+        max_ep_len=max_ep_len,
+        sampling=data_args.sampling,
+        seed=training_args.data_seed or training_args.seed,
+        return_scale=data_args.return_scale or spec.return_scale,
+        env_id=spec.env_id,
+    )
+    collator = DecisionTrajectoryCollator(train_episodes, context_length=K, **collator_kwargs)
+    world = max(training_args.world_size, 1)
+    global_batch = (
+        training_args.per_device_train_batch_size * training_args.gradient_accumulation_steps * world
+    )
+    n_samples = (
+        training_args.max_steps * global_batch
+        if training_args.max_steps > 0
+        else collator.lengths.sum() // (K or 1)
+    )
+    train_dataset = collator.segments(int(n_samples))
+    eval_dataset = None
+    if split is not None:
+        # held-out episodes, normalised with the training statistics
+        val = DecisionTrajectoryCollator(
+            split["test"],
+            context_length=K,
+            state_mean=collator.state_mean,
+            state_std=collator.state_std,
+            **collator_kwargs,
+        )
+        eval_dataset = val.segments(max(training_args.per_device_eval_batch_size * 4, 64), seed=1)
+    else:
+        val = None
+    if eval_dataset is None and training_args.eval_strategy != "no":
+        logger.warning("no held-out episodes: evaluation reports rollouts only")
+
+    # ---------------------------------------------------------------- model
+    max_length = K or longest
+    model = build_model(model_args, state_dim, act_dim, max_ep_len, max_length)
+    collator.write_to_config(model.config)
+    targets = (
+        [float(x) for x in eval_args.eval_target_returns.split(",")]
+        if eval_args.eval_target_returns
+        else list(spec.target_returns)
+    )
+    model.config.target_returns = targets
+    n_params = sum(p.numel() for p in model.parameters())
+    logger.info(
+        "%s: %s parameters, context %s steps", type(model).__name__, f"{n_params:,}", K or "whole episode"
+    )
+
+    eval_context: str | int = eval_args.eval_context
+    if eval_context.isdigit():
+        eval_context = int(eval_context)
+    rollout_kwargs = None
+    if eval_args.eval_episodes > 0:
+        rollout_kwargs = dict(
+            env_id=spec.env_id,
+            n_episodes=eval_args.eval_episodes,
+            target_returns=targets,
+            seed=eval_args.eval_seed,
+            context=eval_context,
+            max_episode_steps=eval_args.eval_max_episode_steps,
+        )
+    data_collator = collator
+    if data_args.trace_segments:
+        data_collator = TracingCollator(collator, data_args.trace_segments, training_args.process_index)
+    if eval_dataset is None:
+        training_args.eval_strategy = "no"
+    trainer = DecisionTrainer(
+        model=model,
+        args=training_args,
+        train_dataset=train_dataset,
+        eval_dataset=eval_dataset,
+        data_collator=data_collator,
+        callbacks=[JsonLogCallback()],
+        rollout_kwargs=rollout_kwargs,
+        eval_data_collator=val,
+    )
+
+    # ---------------------------------------------------------------- train
+    checkpoint = training_args.resume_from_checkpoint
+    if (
+        checkpoint is None
+        and os.path.isdir(training_args.output_dir)
+        and not training_args.overwrite_output_dir
+    ):
+        checkpoint = get_last_checkpoint(training_args.output_dir)
+        if checkpoint:
+            logger.info("resuming from %s (pass --overwrite_output_dir to start over)", checkpoint)
+    result = trainer.train(resume_from_checkpoint=checkpoint)
+    trainer.save_model()  # config.json (with normalisation, scale, env id, targets) + model.safetensors
+    trainer.save_state()
+    metrics = dict(result.metrics)
+    if rollout_kwargs is not None:
+        metrics.update(trainer.evaluate())
+    trainer.log_metrics("final", metrics)
+    trainer.save_metrics("final", metrics)
+    if trainer.is_world_process_zero():
+        final = {
+            "checkpoint": os.path.abspath(training_args.output_dir),
+            "model_type": model_args.model_type,
+            "env_id": spec.env_id,
+            "return_mean": metrics.get("eval_return_mean"),
+            "return_sem": metrics.get("eval_return_sem"),
+            "normalized_score": metrics.get("eval_normalized_score"),
+            "success_rate": metrics.get("eval_success_rate"),
+        }
+        print(
+            f"\nCheckpoint: {final['checkpoint']}  (AutoModel.from_pretrained loads it)\n"
+            f"{spec.env_id}, target {targets[0]:g}: return {_fmt(final['return_mean'])} ± {_fmt(final['return_sem'])}"
+            f" (s.e.), D4RL-normalised score {_fmt(final['normalized_score'])}"
+        )
+        return final
+    return {}
+
+
+def _fmt(x) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    main()

@@ -1,0 +1,302 @@
+"""Return-conditioned rollouts of S4DM, the stock Decision Transformer and BC in real simulators.
+
+Many episodes run at once in a `gymnasium.vector.SyncVectorEnv`, with one batched model call per environment
+step. Episode i is seeded `seed + i`. The target return is reduced by each reward (ρ' = ρ − r, seed 000).
+S4DM (and BC) act through their recurrent `step` over the whole episode (`context="recurrent"`); any model can
+act over a sliding window of its last K steps (`context=K`), which is how the Decision Transformer acts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .envs.make import make_env
+from .envs.specs import get_spec, normalized_score, seed_normalized_score
+
+
+@dataclass
+class EpisodeRecord:
+    """One evaluation episode: its seed, return, length, success (Fetch) and a fault, if the env failed."""
+
+    seed: int
+    episode_return: float = 0.0
+    length: int = 0
+    success: bool | None = None
+    first_success_step: int | None = None
+    fault: str | None = None
+
+
+@dataclass
+class EvaluationResult:
+    """Per-episode records and their aggregates for one model, environment and target return."""
+
+    env_id: str
+    model_type: str
+    target_return: float
+    context: str
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    wall_time_s: float = 0.0
+
+    @property
+    def returns(self) -> np.ndarray:
+        return np.array([e.episode_return for e in self.episodes], dtype=np.float64)
+
+    def success_rate(self, horizon: int | None = None) -> float | None:
+        """Fraction of episodes within 0.05 of the goal at the last step (`horizon=None`), or at some step
+        before `horizon` (seed 001 reports horizons 50 and 100)."""
+        if not self.episodes or self.episodes[0].success is None:
+            return None
+        if horizon is None:
+            return float(np.mean([bool(e.success) for e in self.episodes]))
+        return float(
+            np.mean(
+                [e.first_success_step is not None and e.first_success_step < horizon for e in self.episodes]
+            )
+        )
+
+    def aggregates(self) -> dict[str, float | None]:
+        r = self.returns
+        n = len(r)
+        std = float(r.std(ddof=1)) if n > 1 else 0.0
+        spec = get_spec(self.env_id)
+        out: dict[str, float | None] = {
+            "episodes": n,
+            "return_mean": float(r.mean()) if n else math.nan,
+            "return_std": std,
+            "return_sem": std / math.sqrt(n) if n > 1 else 0.0,
+            "length_mean": float(np.mean([e.length for e in self.episodes])) if n else math.nan,
+            "faults": sum(e.fault is not None for e in self.episodes),
+        }
+        if spec.ref_expert_score is not None and n:
+            scores = normalized_score(self.env_id, r)
+            out["normalized_score"] = float(np.mean(scores))
+            out["normalized_score_sem"] = float(np.std(scores, ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+            out["seed_normalized_score"] = float(np.mean(seed_normalized_score(self.env_id, r)))
+        if spec.family == "fetch":
+            out["success_rate"] = self.success_rate()
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "env_id": self.env_id,
+            "model_type": self.model_type,
+            "target_return": self.target_return,
+            "context": self.context,
+            "wall_time_s": self.wall_time_s,
+            "aggregates": self.aggregates(),
+            "episodes": [asdict(e) for e in self.episodes],
+        }
+
+
+class FaultTolerantEnv(gym.Wrapper):
+    """Ends the episode instead of the evaluation when the simulator raises or goes unstable (non-finite state):
+    the step returns terminated=True with `info["fault"]` describing what happened."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._last_obs = None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._last_obs = obs
+        return obs, info
+
+    def step(self, action):
+        try:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+        except Exception as exc:  # noqa: BLE001 - any simulator failure ends this episode only
+            return self._last_obs, 0.0, True, False, {"fault": f"{type(exc).__name__}: {exc}"}
+        if not np.all(np.isfinite(obs)) or not np.isfinite(reward):
+            return (
+                self._last_obs,
+                0.0,
+                True,
+                False,
+                {"fault": "unstable simulation: non-finite state or reward"},
+            )
+        self._last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+def model_kind(model: torch.nn.Module) -> str:
+    """'s4dm', 'dt' or 'bc' from the model's config."""
+    kinds = {"s4_decision": "s4dm", "decision_transformer": "dt", "behavior_cloning": "bc"}
+    model_type = getattr(getattr(model, "config", None), "model_type", None)
+    if model_type not in kinds:
+        raise ValueError(f"cannot evaluate a model of type {model_type!r}; expected one of {sorted(kinds)}")
+    return kinds[model_type]
+
+
+class _Normalizer:
+    """State normalisation and return scale from the checkpoint's config (written by the collator)."""
+
+    def __init__(self, config: Any, state_dim: int, device: torch.device) -> None:
+        mean = getattr(config, "state_mean", None)
+        std = getattr(config, "state_std", None)
+        self.mean = torch.tensor(mean if mean is not None else [0.0] * state_dim, device=device)
+        self.std = torch.tensor(std if std is not None else [1.0] * state_dim, device=device)
+        self.scale = float(getattr(config, "return_scale", None) or 1000.0)
+
+    def states(self, obs: np.ndarray) -> torch.Tensor:
+        return (torch.as_tensor(obs, dtype=torch.float32, device=self.mean.device) - self.mean) / self.std
+
+
+class _RecurrentActor:
+    """S4DM / BC through `model.step`: constant work per environment step."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.model, self.cache, self.prev = model, None, None
+
+    def act(self, states: torch.Tensor, rtg: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        action, self.cache = self.model.step(states, rtg, timesteps, prev_actions=self.prev, cache=self.cache)
+        self.prev = action
+        return action
+
+
+class _WindowActor:
+    """Any model over its last K steps (the Decision Transformer's evaluation, seed 000 Algorithm 3)."""
+
+    def __init__(self, model: torch.nn.Module, K: int, act_dim: int) -> None:
+        self.model, self.K, self.act_dim = model, K, act_dim
+        self.states: list[torch.Tensor] = []
+        self.rtg: list[torch.Tensor] = []
+        self.timesteps: list[torch.Tensor] = []
+        self.actions: list[torch.Tensor] = []
+
+    def act(self, states: torch.Tensor, rtg: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        self.states.append(states)
+        self.rtg.append(rtg)
+        self.timesteps.append(timesteps)
+        self.actions.append(
+            torch.zeros(states.shape[0], self.act_dim, device=states.device)
+        )  # a_t unknown yet
+        s = torch.stack(self.states[-self.K :], dim=1)  # (B, k, state_dim), k <= K
+        a = torch.stack(self.actions[-self.K :], dim=1)  # (B, k, act_dim)
+        out = self.model(
+            states=s,
+            actions=a,
+            rewards=torch.zeros(s.shape[0], s.shape[1], 1, device=s.device),
+            returns_to_go=torch.stack(self.rtg[-self.K :], dim=1),  # (B, k, 1)
+            timesteps=torch.stack(self.timesteps[-self.K :], dim=1),  # (B, k)
+            attention_mask=torch.ones(s.shape[0], s.shape[1], dtype=torch.long, device=s.device),
+        )
+        action = out.action_preds[:, -1]  # (B, act_dim)
+        self.actions[-1] = action
+        return action
+
+
+def evaluate(
+    model: torch.nn.Module,
+    env_id: str | None = None,
+    n_episodes: int = 10,
+    target_return: float | None = None,
+    seed: int = 0,
+    context: str | int = "auto",
+    max_episode_steps: int | None = None,
+    reward_type: str | None = None,
+    progress: bool = True,
+    num_threads: int | None = 1,
+) -> EvaluationResult:
+    """Roll out `model` for `n_episodes` seeded episodes (seed + i) at once; returns the records and aggregates.
+
+    `env_id` defaults to the checkpoint's `config.env_id`, `target_return` to its first `target_returns` entry or
+    the spec's high target. `context`: "auto" (recurrent for S4DM and BC, a 20-step window for DT),
+    "recurrent", or an int K for a K-step window. `num_threads` bounds torch's intra-op threads during the
+    rollout (None: leave as is): per-step model calls work on tiny tensors, where thread synchronisation costs
+    more than it saves, and the simulator runs on the main thread anyway.
+    """
+    kind = model_kind(model)
+    config = model.config
+    env_id = env_id or getattr(config, "env_id", None)
+    if env_id is None:
+        raise ValueError("evaluate: pass env_id (the model's config has no env_id)")
+    spec = get_spec(env_id)
+    if (config.state_dim, config.act_dim) != (spec.state_dim, spec.act_dim):
+        raise ValueError(
+            f"evaluate: model expects state_dim={config.state_dim}, act_dim={config.act_dim} but {spec.env_id} "
+            f"has state_dim={spec.state_dim}, act_dim={spec.act_dim}"
+        )
+    if not isinstance(n_episodes, int) or n_episodes < 1:
+        raise ValueError(f"evaluate: n_episodes must be a positive integer, got {n_episodes!r}")
+    if context == "auto":
+        context = 20 if kind == "dt" else "recurrent"
+    if context == "recurrent" and kind == "dt":
+        raise ValueError("evaluate: the Decision Transformer has no recurrent mode; use context=K (e.g. 20)")
+    if context != "recurrent" and (not isinstance(context, int) or context < 1):
+        raise ValueError(
+            f"evaluate: context must be 'auto', 'recurrent' or a positive int K, got {context!r}"
+        )
+    if target_return is None:
+        targets = getattr(config, "target_returns", None)
+        target_return = float(targets[0]) if targets else spec.target_return_high
+    reward_type = reward_type or spec.reward_type or "dense"
+    env_kwargs = {"reward_type": reward_type} if spec.family == "fetch" else {}
+
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    norm = _Normalizer(config, spec.state_dim, device)
+    max_ep_len = getattr(config, "max_ep_len", 4096)
+    horizon = max_episode_steps or spec.max_episode_steps
+    venv = gym.vector.SyncVectorEnv(
+        [lambda: FaultTolerantEnv(make_env(spec.env_id, max_episode_steps=horizon, **env_kwargs))]
+        * n_episodes,
+        autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP,
+    )
+    records = [EpisodeRecord(seed=seed + i) for i in range(n_episodes)]
+    actor = _RecurrentActor(model) if context == "recurrent" else _WindowActor(model, context, spec.act_dim)
+    start = time.perf_counter()
+    threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+    try:
+        obs, _ = venv.reset(seed=[seed + i for i in range(n_episodes)])
+        rtg = torch.full((n_episodes, 1), target_return / norm.scale, device=device)
+        done = np.zeros(n_episodes, dtype=bool)
+        bar = tqdm(
+            total=horizon, desc=f"eval {kind} {spec.env_id}", unit="step", disable=not progress, leave=False
+        )
+        with torch.inference_mode():
+            for t in range(horizon):
+                timesteps = torch.full((n_episodes,), min(t, max_ep_len - 1), dtype=torch.long, device=device)
+                action = actor.act(norm.states(obs), rtg, timesteps)  # (n, act_dim)
+                obs, reward, terminated, truncated, info = venv.step(
+                    action.float().cpu().numpy().astype(np.float64)
+                )
+                for i in np.flatnonzero(~done):
+                    rec = records[i]
+                    rec.episode_return += float(reward[i])
+                    rec.length += 1
+                    if "fault" in info and info.get("_fault", np.zeros(n_episodes, bool))[i]:
+                        rec.fault = str(info["fault"][i])
+                    if spec.family == "fetch" and "is_success" in info:
+                        success = bool(info["is_success"][i])
+                        rec.success = success
+                        if success and rec.first_success_step is None:
+                            rec.first_success_step = t
+                done |= terminated | truncated
+                rtg = rtg - torch.as_tensor(reward, dtype=torch.float32, device=device)[:, None] / norm.scale
+                bar.update(1)
+                if done.all():
+                    break
+        bar.close()
+    finally:
+        venv.close()
+        model.train(was_training)
+        torch.set_num_threads(threads)
+    return EvaluationResult(
+        env_id=spec.env_id,
+        model_type=kind,
+        target_return=float(target_return),
+        context=str(context),
+        episodes=records,
+        wall_time_s=time.perf_counter() - start,
+    )
