@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 import torch
 import transformers
 from transformers import (
-    AutoModel,
     DecisionTransformerConfig,
     DecisionTransformerModel,
     HfArgumentParser,
@@ -33,8 +32,7 @@ from transformers import (
 from transformers.trainer_utils import get_last_checkpoint
 
 import hf_s4dm  # noqa: F401  (registers the Auto classes)
-from hf_s4dm import S4DecisionConfig, S4DecisionModel
-from hf_s4dm.configuration_bc import BehaviorCloningConfig
+from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfig, S4DecisionModel
 from hf_s4dm.data import DecisionTrajectoryCollator, collect, get_metadata, load_episodes, summarize
 from hf_s4dm.envs.specs import get_spec
 from hf_s4dm.training import DecisionTrainer, JsonLogCallback
@@ -241,7 +239,7 @@ def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep
         context_steps=model_args.context_steps,
         dropout=0.1 if model_args.dropout is None else model_args.dropout,
     )
-    return AutoModel.from_config(config)
+    return BehaviorCloningModel(config)
 
 
 class TracingCollator:

@@ -1,15 +1,27 @@
 """hf_s4dm: S4DM, the stock Decision Transformer and BC for offline RL with transformers.
 
-Importing the package registers "s4_decision" with `AutoConfig` and `AutoModel`.
+Importing the package registers "s4_decision" (S4DM) and "behavior_cloning" (BC) with `AutoConfig` and
+`AutoModel`, next to transformers' own "decision_transformer".
 """
 
 from transformers import AutoConfig, AutoModel
 
+from .configuration_bc import BehaviorCloningConfig
 from .configuration_s4dm import S4DecisionConfig
+from .modeling_bc import BehaviorCloningModel, BehaviorCloningOutput
 from .modeling_s4dm import S4DecisionCache, S4DecisionModel, S4DecisionOutput
 
-AutoConfig.register(S4DecisionConfig.model_type, S4DecisionConfig, exist_ok=True)
-AutoModel.register(S4DecisionConfig, S4DecisionModel, exist_ok=True)
+for _config, _model in ((S4DecisionConfig, S4DecisionModel), (BehaviorCloningConfig, BehaviorCloningModel)):
+    AutoConfig.register(_config.model_type, _config, exist_ok=True)
+    AutoModel.register(_config, _model, exist_ok=True)
 
 __version__ = "0.1.0"
-__all__ = ["S4DecisionCache", "S4DecisionConfig", "S4DecisionModel", "S4DecisionOutput"]
+__all__ = [
+    "BehaviorCloningConfig",
+    "BehaviorCloningModel",
+    "BehaviorCloningOutput",
+    "S4DecisionCache",
+    "S4DecisionConfig",
+    "S4DecisionModel",
+    "S4DecisionOutput",
+]
