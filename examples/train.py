@@ -1,7 +1,7 @@
 """Train S4DM, the stock Decision Transformer or BC on an offline-RL dataset with the Hugging Face Trainer.
 
     accelerate launch examples/train.py                          # embedded default: S4DM on a small Hopper set
-    accelerate launch examples/train.py --model_type dt --dataset hf_s4dm/hopper/medium-small-v0
+    accelerate launch examples/train.py --model_type dt --dataset hf_s4dm/fetchpush/random-v0
     accelerate launch --multi_gpu --num_processes 2 examples/train.py --max_steps 200   # 2 CPU processes
     python examples/train.py --help
 
@@ -40,7 +40,7 @@ from hf_s4dm.training import DecisionTrainer, JsonLogCallback
 logger = logging.getLogger("hf_s4dm.train")
 
 MODEL_TYPES = ("s4dm", "dt", "bc")
-DEFAULT_DATASET = "hf_s4dm/hopper/medium-small-v0"
+DEFAULT_ENV = "Hopper-v5"
 
 
 @dataclass
@@ -69,7 +69,7 @@ class ModelArguments:
 @dataclass
 class DataArguments:
     dataset: str | None = field(
-        default=None, metadata={"help": f"dataset path or id (default: {DEFAULT_DATASET})"}
+        default=None, metadata={"help": "dataset path or id (default: a small Hopper-v5 set collected on first use)"}
     )
     dataset_config: str | None = field(default=None, metadata={"help": "hub config, e.g. hopper-medium-v2"})
     env_id: str | None = field(
@@ -177,28 +177,37 @@ def check_arguments(model_args: ModelArguments, data_args: DataArguments, eval_a
 
 
 def ensure_default_dataset(n_episodes: int) -> str:
-    """The embedded default: Hopper-v5 episodes of the shipped medium behaviour policy, collected on first use."""
+    """The embedded default: Hopper-v5 episodes of the shipped SAC behaviour policy, collected on first use.
+
+    The id carries a hash of the policy weights, so a retrained policy never reuses a stale cached dataset.
+    """
+    import hashlib
+
     import minari
 
-    if DEFAULT_DATASET in minari.list_local_datasets():
-        return DEFAULT_DATASET
-    from hf_s4dm.envs.behavior import load_behavior_policy
+    from hf_s4dm.envs.behavior import WEIGHTS_DIR, load_behavior_policy
 
+    weights = WEIGHTS_DIR / f"{DEFAULT_ENV}-medium.safetensors"
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:8]
+    dataset_id = f"hf_s4dm/hopper/default-{n_episodes}ep-{digest}-v0"
+    if dataset_id in minari.list_local_datasets():
+        return dataset_id
     logger.info(
-        "collecting the default dataset %s (%d Hopper-v5 episodes, first use only)",
-        DEFAULT_DATASET,
+        "collecting %s: %d %s episodes of %s (first use only)",
+        dataset_id,
         n_episodes,
+        DEFAULT_ENV,
+        weights.name,
     )
-    policy = load_behavior_policy("Hopper-v5", "medium")
     collect(
-        "Hopper-v5",
-        policy,
+        DEFAULT_ENV,
+        load_behavior_policy(DEFAULT_ENV, "medium"),
         n_episodes=n_episodes,
-        dataset_id=DEFAULT_DATASET,
+        dataset_id=dataset_id,
         seed=0,
-        description="hf_s4dm embedded default: Hopper-v5, shipped SAC medium behaviour policy",
+        description=f"hf_s4dm embedded default: {DEFAULT_ENV}, shipped SAC behaviour policy {weights.name}",
     )
-    return DEFAULT_DATASET
+    return dataset_id
 
 
 def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep_len: int, max_length: int):
@@ -282,7 +291,10 @@ def main(argv: list[str] | None = None) -> dict:
         progress=training_args.process_index == 0,
     )
     summary = summarize(episodes)
-    logger.info("dataset %s: %s", dataset_id, summary)
+    logger.info(
+        "dataset %s: %d episodes, %d steps, return max / mean / min %.1f / %.1f / %.1f",
+        dataset_id, summary.n_episodes, summary.n_steps, summary.return_max, summary.return_mean, summary.return_min,
+    )  # fmt: skip
     env_id = data_args.env_id or get_metadata(episodes).get("env_id")
     if env_id is None:
         raise ValueError(f"{dataset_id}: the dataset names no environment; pass --env_id (e.g. Hopper-v5)")
