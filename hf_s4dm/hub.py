@@ -1,0 +1,525 @@
+"""Model cards for trained checkpoints, and pushing a checkpoint folder to the Hugging Face Hub.
+
+A checkpoint folder is what `examples/train.py` leaves in its output_dir: `config.json` (with env_id, the state
+normalisation, return_scale and target_returns), `model.safetensors`, the model's source files (S4DM, BC),
+`log.jsonl`, `rollouts.jsonl`, `final_results.json`, `trainer_state.json` and `training_args.bin`. Only
+`config.json` is required; the card says what is missing instead of failing.
+
+The card is `model_cards/offline_rl_model_card.md` rendered with `huggingface_hub.ModelCard.from_template`; its
+YAML header holds the metadata the hub's RL pages read: `library_name: transformers`, the tags, and a
+`model-index` whose results have task `reinforcement-learning`, dataset = the environment id, and the metric
+`mean_reward` as "mean +/- std" (the format the RL leaderboards parse), plus the D4RL `normalized_score`
+(MuJoCo) or the `success_rate` (Fetch).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+from huggingface_hub import EvalResult, HfApi, ModelCard, ModelCardData
+from huggingface_hub.errors import HFValidationError
+from huggingface_hub.utils import validate_repo_id
+
+from .envs.specs import get_spec
+from .plots import plot_training_curves
+
+TEMPLATE_PATH = Path(__file__).resolve().parent.parent / "model_cards" / "offline_rl_model_card.md"
+CURVES_PNG = "training_curves.png"
+
+# Not uploaded by push_checkpoint: intermediate Trainer checkpoints (optimizer state, several copies of the
+# weights; the final model is at the top level) and training_args.bin (a pickle, which loading would run as
+# code and which needs examples/train.py's argument class; its hyper-parameters are in the card).
+PUSH_IGNORE_PATTERNS = ["checkpoint-*/", "training_args.bin", "__pycache__/", "*.pyc"]
+
+_MODELS: dict[str, dict[str, Any]] = {
+    "s4_decision": {
+        "short": "s4dm",
+        "label": "S4DM, the Decision Transformer with an S4 backbone",
+        "tags": ["s4", "s4dm", "state-space-model", "decision-transformer"],
+        "summary": "S4DM, a return-conditioned policy: the Decision Transformer's GPT-2 stack replaced by S4 "
+        "structured-state-space layers, trained offline on logged episodes.",
+    },
+    "decision_transformer": {
+        "short": "dt",
+        "label": "the stock transformers DecisionTransformerModel",
+        "tags": ["decision-transformer"],
+        "summary": "A Decision Transformer (`transformers.DecisionTransformerModel`), a return-conditioned "
+        "GPT-2 policy, trained offline on logged episodes.",
+    },
+    "behavior_cloning": {
+        "short": "bc",
+        "label": "behaviour cloning, an MLP policy",
+        "tags": ["behavior-cloning"],
+        "summary": "A behaviour-cloning MLP policy trained offline on logged episodes, the baseline next to "
+        "S4DM and the Decision Transformer.",
+    },
+}
+
+_FAMILY_TAGS = {"mujoco": ["mujoco", "gymnasium"], "fetch": ["gymnasium-robotics", "fetch", "robotics"]}
+_FAMILY_LABELS = {"mujoco": "MuJoCo locomotion, gymnasium", "fetch": "gymnasium-robotics Fetch"}
+
+# training-argument fields shown in the card, in this order
+_HYPERPARAMETERS = (
+    "learning_rate",
+    "weight_decay",
+    "adam_beta1",
+    "adam_beta2",
+    "adam_epsilon",
+    "optim",
+    "lr_scheduler_type",
+    "warmup_steps",
+    "max_grad_norm",
+    "per_device_train_batch_size",
+    "gradient_accumulation_steps",
+    "max_steps",
+    "num_train_epochs",
+    "seed",
+)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ValueError(
+            f"{path}: not valid JSON ({exc.msg}, line {exc.lineno}); the file is corrupt"
+        ) from exc
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    records = []
+    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if line.strip():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise ValueError(
+                    f"{path}, line {lineno}: not valid JSON ({exc.msg}); the file is corrupt"
+                ) from exc
+    return records
+
+
+class _Recorded:
+    """Stand-in for every class named in a training_args.bin pickle: keeps the constructor arguments and the
+    state, runs nothing."""
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> _Recorded:  # pickle's NEWOBJ calls __new__, REDUCE both
+        obj = super().__new__(cls)
+        obj.args = args
+        return obj
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def __setstate__(self, state: Any) -> None:
+        self.state = state[0] if isinstance(state, tuple) else state
+
+
+class _RecordingUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> type:
+        return type(name, (_Recorded,), {})
+
+    def persistent_load(self, pid: Any) -> None:  # torch tensors: not needed for the arguments
+        return None
+
+
+def _plain(value: Any) -> Any:
+    """A recorded enum member or device -> its value; anything else unchanged."""
+    if isinstance(value, _Recorded):
+        return value.args[0] if len(value.args) == 1 else None
+    return value
+
+
+def load_training_arguments(output_dir: str | Path) -> dict[str, Any]:
+    """The Trainer's arguments of a checkpoint folder as a plain dict; {} when none are stored.
+
+    Reads `training_args.json` (`TrainingArguments.to_dict()`) when present, else `training_args.bin` with an
+    unpickler that builds no objects and runs no code from the file (the pickle names examples/train.py's own
+    argument class, which a plain `torch.load` cannot find). Raises ValueError when the file is corrupt.
+    """
+    folder = Path(output_dir)
+    as_json = folder / "training_args.json"
+    if as_json.is_file():
+        return dict(_read_json(as_json))
+    as_bin = folder / "training_args.bin"
+    if not as_bin.is_file():
+        return {}
+    try:
+        with zipfile.ZipFile(as_bin) as archive:
+            name = next(n for n in archive.namelist() if n.endswith("/data.pkl") or n == "data.pkl")
+            obj = _RecordingUnpickler(archive.open(name)).load()
+    except (zipfile.BadZipFile, StopIteration, pickle.UnpicklingError, EOFError) as exc:
+        raise ValueError(
+            f"{as_bin}: not a torch-saved TrainingArguments ({type(exc).__name__}); delete it or re-save it "
+            "with torch.save(trainer.args, ...)"
+        ) from exc
+    state = getattr(obj, "state", None)
+    if not isinstance(state, dict):
+        raise ValueError(f"{as_bin}: holds no TrainingArguments fields")
+    return {k: _plain(v) for k, v in state.items()}
+
+
+def _finite(x: Any) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and math.isfinite(x) else None
+
+
+def evaluation_rows(
+    output_dir: str | Path, target_returns: list[float] | None = None
+) -> tuple[list[dict], str | None]:
+    """The last evaluation of a checkpoint folder, one row per target return, and the file it came from.
+
+    Each row: target_return, step, episodes, return_mean, return_std, return_sem, normalized_score,
+    seed_normalized_score, success_rate (None where not measured) and best_return_mean / best_step, the best
+    mean over all evaluations (seed 000 reports the maximum over iterations). Reads `rollouts.jsonl` (the last
+    record per target at the last evaluated step), else `final_results.json`; ([], None) when neither exists.
+    """
+    folder = Path(output_dir)
+    rollouts = folder / "rollouts.jsonl"
+    if rollouts.is_file():
+        records = _read_jsonl(rollouts)
+        for i, rec in enumerate(records):
+            if not isinstance(rec.get("aggregates"), dict) or "step" not in rec or "target_return" not in rec:
+                raise ValueError(
+                    f"{rollouts}, record {i}: expected keys step, target_return, aggregates "
+                    "(written by hf_s4dm.training.DecisionTrainer)"
+                )
+        if records:
+            last_step = max(rec["step"] for rec in records)
+            last: dict[float, dict] = {}
+            best: dict[float, tuple[float, int]] = {}
+            for rec in records:
+                target = rec["target_return"]
+                mean = _finite(rec["aggregates"].get("return_mean"))
+                if mean is not None and (target not in best or mean > best[target][0]):
+                    best[target] = (mean, rec["step"])
+                if rec["step"] == last_step:
+                    last[target] = rec  # the final evaluate() repeats the last scheduled one: keep the later
+            order = [t for t in (target_returns or []) if t in last] + [
+                t for t in last if t not in (target_returns or [])
+            ]
+            rows = []
+            for target in order:
+                agg = last[target]["aggregates"]
+                rows.append(
+                    {
+                        "target_return": target,
+                        "step": last_step,
+                        "context": last[target].get("context"),
+                        "episodes": agg.get("episodes"),
+                        **{
+                            k: _finite(agg.get(k))
+                            for k in (
+                                "return_mean",
+                                "return_std",
+                                "return_sem",
+                                "normalized_score",
+                                "seed_normalized_score",
+                                "success_rate",
+                            )
+                        },
+                        "best_return_mean": best.get(target, (None, None))[0],
+                        "best_step": best.get(target, (None, None))[1],
+                    }
+                )
+            return rows, rollouts.name
+    final = folder / "final_results.json"
+    if final.is_file():
+        metrics = _read_json(final)
+        rows = []
+        for i, target in enumerate(target_returns or [None]):
+            tag = "" if i == 0 else f"_target{i}"
+            if _finite(metrics.get(f"eval_return_mean{tag}")) is None:
+                continue
+            rows.append(
+                {
+                    "target_return": target,
+                    "step": None,
+                    "context": None,
+                    "episodes": int(metrics.get(f"eval_episodes{tag}", 0)) or None,
+                    **{
+                        k: _finite(metrics.get(f"eval_{k}{tag}"))
+                        for k in (
+                            "return_mean",
+                            "return_std",
+                            "return_sem",
+                            "normalized_score",
+                            "seed_normalized_score",
+                            "success_rate",
+                        )
+                    },
+                    "best_return_mean": None,
+                    "best_step": None,
+                }
+            )
+        if rows:
+            return rows, final.name
+    return [], None
+
+
+def mean_reward(mean: float, std: float | None) -> str:
+    """The hub RL leaderboards' metric string: "1540.23 +/- 120.50"."""
+    return f"{mean:.2f} +/- {(std or 0.0):.2f}"
+
+
+def _fmt(x: float | None, spec: str = ".2f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def _dataset_size(dataset_id: str) -> tuple[int | None, int | None]:
+    """(episodes, steps) of a local Minari dataset; (None, None) for anything else."""
+    try:
+        import minari
+
+        if dataset_id not in minari.list_local_datasets():
+            return None, None
+        dataset = minari.load_dataset(dataset_id)
+        return int(dataset.total_episodes), int(dataset.total_steps)
+    except Exception:  # noqa: BLE001 - the size is decoration; an unreadable dataset must not stop the card
+        return None, None
+
+
+def _is_hub_dataset(dataset_id: str) -> bool:
+    """Whether `dataset_id` names a hub dataset (owner/name), not a Minari id (a/b/c-v0) or a local path."""
+    if Path(dataset_id).exists() or dataset_id.count("/") != 1:
+        return False
+    try:
+        validate_repo_id(dataset_id)
+    except HFValidationError:
+        return False
+    return True
+
+
+def render_model_card(
+    output_dir: str | Path,
+    dataset_id: str | None = None,
+    model_name: str | None = None,
+    repo_id: str | None = None,
+    license: str | None = None,
+) -> ModelCard:
+    """The model card of the checkpoint in `output_dir`, rendered from model_cards/offline_rl_model_card.md.
+
+    Writes the training-curves PNG (`training_curves.png`) into `output_dir` when `log.jsonl` has losses, and
+    embeds it by relative path. `dataset_id` names the offline dataset (the folder does not record it);
+    `model_name` names the model-index entry (default "<s4dm|dt|bc>-<env_id>"); `repo_id` is used in the
+    loading snippet (default: the folder path). Raises FileNotFoundError when `output_dir` or its config.json
+    is missing, ValueError when config.json lacks env_id or has an unknown model_type or a file is corrupt.
+    """
+    folder = Path(output_dir)
+    config_path = folder / "config.json"
+    if not config_path.is_file():
+        raise FileNotFoundError(
+            f"{config_path}: not found; output_dir must be a saved checkpoint folder "
+            "(examples/train.py / trainer.save_model() writes config.json there)"
+        )
+    config = _read_json(config_path)
+    model_type = config.get("model_type")
+    if model_type not in _MODELS:
+        raise ValueError(
+            f"{config_path}: model_type {model_type!r} has no model card; expected one of {', '.join(_MODELS)}"
+        )
+    env_id = config.get("env_id")
+    if not env_id:
+        raise ValueError(
+            f"{config_path}: no env_id; the card's evaluation needs it. Set config.env_id (the collator's "
+            "write_to_config does) and save again"
+        )
+    spec = get_spec(env_id)
+    info = _MODELS[model_type]
+    targets = [float(t) for t in config.get("target_returns") or spec.target_returns]
+    model_name = model_name or f"{info['short']}-{spec.env_id}"
+
+    trainer_state = (
+        _read_json(folder / "trainer_state.json") if (folder / "trainer_state.json").is_file() else {}
+    )
+    args = load_training_arguments(folder)
+    hyperparameters = []
+    for k in _HYPERPARAMETERS:
+        value = _plain(args.get(k))
+        if value is None or (k == "num_train_epochs" and (args.get("max_steps") or 0) > 0):
+            continue  # max_steps > 0 overrides the epoch count
+        if k == "warmup_steps" and isinstance(value, float) and 0 < value < 1:
+            value = f"{value:g} (a fraction of the steps)"
+        hyperparameters.append((k, value))
+    if trainer_state.get("train_batch_size") and not args:
+        hyperparameters.append(("train_batch_size", trainer_state["train_batch_size"]))
+
+    curves = None
+    log = folder / "log.jsonl"
+    if log.is_file():
+        try:
+            plot_training_curves(log, folder / CURVES_PNG, target_returns=targets, title=f"{model_name}")
+            curves = CURVES_PNG
+        except ValueError as exc:
+            if "no 'loss' or 'eval_loss'" not in str(exc):
+                raise  # a corrupt log is an error; a log without losses just has no curves
+
+    rows, eval_source = evaluation_rows(folder, targets)
+    has_d4rl = spec.ref_expert_score is not None and any(r["normalized_score"] is not None for r in rows)
+    is_fetch = spec.family == "fetch"
+    eval_results = []
+    for row in rows:
+        if row["return_mean"] is None:
+            continue
+        target = row["target_return"]
+        row.update(
+            target=_fmt(target, "g") if target is not None else "default",
+            return_text=f"{row['return_mean']:.2f} ± {_fmt(row['return_std'])}",
+            sem_text=_fmt(row["return_sem"]),
+            normalized_text=_fmt(row["normalized_score"], ".1f"),
+            seed_normalized_text=_fmt(row["seed_normalized_score"], ".1f"),
+            success_text=_fmt(row["success_rate"], ".2f"),
+            best_text=(
+                f"{row['best_return_mean']:.2f} ({row['best_step']})"
+                if row["best_return_mean"] is not None
+                else "n/a"
+            ),
+        )
+        common = dict(
+            task_type="reinforcement-learning",
+            task_name="Reinforcement Learning",
+            dataset_type=spec.env_id,
+            dataset_name=spec.env_id,
+            # two targets give two results on the same environment; the config tells them apart
+            metric_config=f"target_return={target:g}" if target is not None else None,
+        )
+        eval_results.append(
+            EvalResult(
+                metric_type="mean_reward",
+                metric_name="mean_reward",
+                metric_value=mean_reward(row["return_mean"], row["return_std"]),
+                **common,
+            )
+        )
+        if row["normalized_score"] is not None:
+            eval_results.append(
+                EvalResult(
+                    metric_type="normalized_score",
+                    metric_name="D4RL normalized score",
+                    metric_value=round(row["normalized_score"], 2),
+                    **common,
+                )
+            )
+        if row["success_rate"] is not None:
+            eval_results.append(
+                EvalResult(
+                    metric_type="success_rate",
+                    metric_name="success rate",
+                    metric_value=round(row["success_rate"], 4),
+                    **common,
+                )
+            )
+    rows = [r for r in rows if r["return_mean"] is not None]
+
+    has_remote_code = "auto_map" in config
+    tags = ["reinforcement-learning", "offline-rl", "hf_s4dm", spec.env_id, *info["tags"]]
+    tags += _FAMILY_TAGS[spec.family]
+    if has_remote_code:
+        tags.append("custom_code")
+    card_data = ModelCardData(
+        library_name="transformers",
+        pipeline_tag="reinforcement-learning",
+        license=license,
+        tags=tags,
+        datasets=[dataset_id] if dataset_id and _is_hub_dataset(dataset_id) else None,
+        model_name=model_name,
+        eval_results=eval_results or None,
+    )
+    episodes, steps = _dataset_size(dataset_id) if dataset_id else (None, None)
+    return ModelCard.from_template(
+        card_data,
+        template_path=str(TEMPLATE_PATH),
+        title=f"{model_name}: {info['label']} on {spec.env_id}",
+        summary=info["summary"],
+        model_type=model_type,
+        model_label=info["label"],
+        config=config,
+        env_id=spec.env_id,
+        env_family_label=_FAMILY_LABELS[spec.family],
+        dataset_id=dataset_id,
+        dataset_episodes=episodes,
+        dataset_steps=steps,
+        global_step=trainer_state.get("global_step"),
+        epoch=trainer_state.get("epoch"),
+        transformers_version=config.get("transformers_version"),
+        hyperparameters=hyperparameters,
+        curves_png=curves,
+        eval_rows=rows,
+        eval_step=rows[0]["step"]
+        if rows and rows[0]["step"] is not None
+        else trainer_state.get("global_step"),
+        eval_source=eval_source,
+        eval_context=rows[0]["context"] if rows else None,
+        has_d4rl=has_d4rl,
+        has_best=any(r["best_return_mean"] is not None for r in rows),
+        is_fetch=is_fetch,
+        ref_random=spec.ref_random_score,
+        ref_expert=spec.ref_expert_score,
+        has_remote_code=has_remote_code,
+        load_id=repo_id or str(folder),
+        first_target=f"{targets[0]:g}",
+    )
+
+
+def write_model_card(
+    output_dir: str | Path,
+    dataset_id: str | None = None,
+    model_name: str | None = None,
+    repo_id: str | None = None,
+    license: str | None = None,
+) -> Path:
+    """Render the card (see `render_model_card`) and save it as `output_dir/README.md`; returns that path."""
+    card = render_model_card(
+        output_dir, dataset_id=dataset_id, model_name=model_name, repo_id=repo_id, license=license
+    )
+    path = Path(output_dir) / "README.md"
+    card.save(path)
+    return path
+
+
+def push_checkpoint(
+    output_dir: str | Path,
+    repo_id: str,
+    private: bool = False,
+    token: str | None = None,
+    commit_message: str = "Upload hf_s4dm checkpoint and model card",
+    dataset_id: str | None = None,
+    model_name: str | None = None,
+    license: str | None = None,
+) -> str:
+    """Write the model card into `output_dir` and upload the folder to the hub model repo `repo_id` (created
+    if needed); returns the repo URL.
+
+    Skips `PUSH_IGNORE_PATTERNS` (checkpoint-*/ subfolders, training_args.bin). Raises ValueError for a bad
+    `repo_id` and FileNotFoundError when `output_dir` lacks config.json or model.safetensors, both before any
+    request to the hub.
+    """
+    if not isinstance(repo_id, str) or repo_id.count("/") > 1:
+        raise ValueError(f"push_checkpoint: repo_id must be 'name' or 'owner/name', got {repo_id!r}")
+    try:
+        validate_repo_id(repo_id)
+    except HFValidationError as exc:
+        raise ValueError(f"push_checkpoint: repo_id {repo_id!r} is not a valid hub repo id: {exc}") from exc
+    folder = Path(output_dir)
+    for required in ("config.json", "model.safetensors"):
+        if not (folder / required).is_file():
+            raise FileNotFoundError(
+                f"{folder / required}: not found; push a folder saved by trainer.save_model() "
+                "(examples/train.py's output_dir)"
+            )
+    write_model_card(folder, dataset_id=dataset_id, model_name=model_name, repo_id=repo_id, license=license)
+    api = HfApi(token=token)
+    repo_url = api.create_repo(repo_id, private=private, exist_ok=True, repo_type="model", token=token)
+    api.upload_folder(
+        repo_id=repo_url.repo_id,
+        folder_path=folder,
+        repo_type="model",
+        commit_message=commit_message,
+        ignore_patterns=PUSH_IGNORE_PATTERNS,
+        token=token,
+    )
+    return str(repo_url)
