@@ -26,7 +26,7 @@ from huggingface_hub.errors import HFValidationError
 from huggingface_hub.utils import validate_repo_id
 
 from .envs.specs import get_spec
-from .plots import plot_training_curves
+from .plots import plot_training_curves, read_log
 
 TEMPLATE_PATH = Path(__file__).resolve().parent.parent / "model_cards" / "offline_rl_model_card.md"
 CURVES_PNG = "training_curves.png"
@@ -309,6 +309,11 @@ def render_model_card(
     loading snippet (default: the folder path). Raises FileNotFoundError when `output_dir` or its config.json
     is missing, ValueError when config.json lacks env_id or has an unknown model_type or a file is corrupt.
     """
+    if not TEMPLATE_PATH.is_file():
+        raise FileNotFoundError(
+            f"{TEMPLATE_PATH}: the model card template is missing; it ships in the repository's model_cards/ "
+            "folder, so install hf_s4dm from a source checkout (pip install -e .)"
+        )
     folder = Path(output_dir)
     config_path = folder / "config.json"
     if not config_path.is_file():
@@ -350,13 +355,10 @@ def render_model_card(
 
     curves = None
     log = folder / "log.jsonl"
-    if log.is_file():
-        try:
-            plot_training_curves(log, folder / CURVES_PNG, target_returns=targets, title=f"{model_name}")
-            curves = CURVES_PNG
-        except ValueError as exc:
-            if "no 'loss' or 'eval_loss'" not in str(exc):
-                raise  # a corrupt log is an error; a log without losses just has no curves
+    # a corrupt log raises; a log without losses (logging_steps 0) just gives a card without curves
+    if log.is_file() and any("loss" in r or "eval_loss" in r for r in read_log(log)):
+        plot_training_curves(log, folder / CURVES_PNG, target_returns=targets, title=model_name)
+        curves = CURVES_PNG
 
     rows, eval_source = evaluation_rows(folder, targets)
     has_d4rl = spec.ref_expert_score is not None and any(r["normalized_score"] is not None for r in rows)
