@@ -296,3 +296,14 @@ def test_kernel_classes_shapes() -> None:
     with torch.no_grad():
         assert S4DKernel(5, d_state=8, init="inv")(33).shape == (5, 33)
         assert S4DPLRKernel(5, d_state=8, l_max=33)(33).shape == (5, 33)
+
+
+def test_dplr_setup_with_large_state_and_two_threads() -> None:
+    # No batched LU in setup_step: threaded LAPACK getrf fails for N > 128 on this CPU build (oneMKL DLASWP).
+    torch.manual_seed(13)
+    torch.set_num_threads(2)
+    layer = S4Layer(2, d_state=256, mode="dplr", l_max=256)
+    u = torch.randn(1, 256, 2)
+    with torch.no_grad():
+        y_conv = layer(u)
+    assert (y_conv - run_steps(layer, u)).abs().max().item() <= 1e-4

@@ -67,9 +67,9 @@ class S4Block(nn.Module):
             z = z * mask[..., None].to(z.dtype)  # (B, L, H)
         return self._after_ssm(self.layer(z), x)  # (B, L, H)
 
-    def setup_step(self) -> None:
-        """Discretise the S4 layer once for `step`."""
-        self.layer.setup_step()
+    def setup_step(self, force: bool = False) -> None:
+        """Discretise the S4 layer once for `step` (a no-op while its parameters are unchanged, unless `force`)."""
+        self.layer.setup_step(force)
 
     def default_state(self, batch_size: int, device: torch.device | str | None = None) -> torch.Tensor:
         """Zero recurrent state of the S4 layer (B, H, N/2), complex128."""

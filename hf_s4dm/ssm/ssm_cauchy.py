@@ -10,7 +10,7 @@ MAX_CHUNK_ELEMENTS = 2**24
 
 
 def _cauchy_chunk(v: torch.Tensor, lam: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    R = 1.0 / (a[:, None, :] - b[None, None, :] * lam[:, :, None])  # (H, N, Fc)
+    R = (a[:, None, :] - b[None, None, :] * lam[:, :, None]).reciprocal()  # (H, N, Fc)
     return torch.einsum("vhn,hnf->vhf", v, R)  # (V, H, Fc)
 
 

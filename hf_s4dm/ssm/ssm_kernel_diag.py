@@ -80,12 +80,15 @@ class S4DKernel(nn.Module):
 
     # ------------------------------------------------------------------ recurrence
     @torch.no_grad()
-    def setup_step(self) -> None:
+    def setup_step(self, force: bool = False) -> None:
         """Discretise once for `step`: dA, dB, dC (H, N/2) complex128.
 
         The recurrence runs in complex128: its O(H·N) work per token is tiny, and rounding dA to complex64
-        would drift the phase of dA^t by t·1e-7 over long episodes.
+        would drift the phase of dA^t by t·1e-7 over long episodes. Does nothing when the parameters have not
+        changed since the last call, unless `force` (needed only after writes through `param.data`).
         """
+        if self._step.fresh(self) and not force:
+            return
         _, dA, dB = self._discrete()  # (H, N/2) each
         self._step.store(self, dA=dA, dB=dB, dC=torch.view_as_complex(self.C).to(torch.complex128))
 

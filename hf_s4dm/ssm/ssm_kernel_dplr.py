@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from .ssm_cauchy import cauchy_conj
+from .ssm_cauchy import MAX_CHUNK_ELEMENTS, cauchy_conj
 from .ssm_init import init_log_dt, nplr_legs, on_default_device
 from .ssm_optim import register_ssm_parameter
 from .ssm_step_cache import StepCache
@@ -90,31 +90,49 @@ class S4DPLRKernel(nn.Module):
         return torch.fft.irfft(k_f, n=Lk)[..., :L]  # (H, L)
 
     # ------------------------------------------------------------------ recurrence
-    @torch.no_grad()
-    def setup_step(self) -> None:
-        """Discretise once for `step`: the Woodbury factors of the bilinear step and the true C.
+    def _true_C(self, dt: torch.Tensor, Lam: torch.Tensor, P: torch.Tensor, Ct: torch.Tensor) -> torch.Tensor:
+        """C = C̃ (I - dA^l_max)^-1 (H, N/2), complex128, without forming dA.
 
-        C = C̃ (I - dA^l_max)^-1 needs dA densely: done once, in float64, as a real (H, N, N) matrix in the
-        basis U x = √2 (Re x, Im x) of the conj-expanded state (4x cheaper than complex).
+        (I - dA^L)^-1 = Σ_j dA^(jL) = (1/L) Σ_k (I - dA ω_k)^-1 over all L roots of unity ω_k (the powers that
+        are not multiples of L cancel), and (I - dA ω)^-1 = T(ω)^-1 (I - Δ/2 A) with the DPLR matrix
+        T(ω) = (1-ω) I - (1+ω) Δ/2 A, inverted by Woodbury. So C costs O(H·N·L) like the kernel, no dense
+        (H, N, N) algebra (no LU: batched LAPACK getrf for N > 128 fails on some threaded CPU builds).
         """
+        L = self.l_max
+        lam, p, ct = (torch.cat([z, z.conj()], dim=-1) for z in (Lam, P, Ct))  # (H, N) conj-expanded
+        h = (dt / 2)[:, None, None]  # (H, 1, 1)
+        H, N = lam.shape
+        S = torch.zeros(H, N, dtype=lam.dtype, device=lam.device)  # Σ_k c̃ T(ω_k)^-1
+        chunk = max(1, (MAX_CHUNK_ELEMENTS // 2) // (H * N))
+        for start in range(0, L, chunk):  # chunks of the L frequencies, bounded memory
+            k = torch.arange(start, min(L, start + chunk), dtype=torch.float64, device=lam.device)  # (Lc,)
+            half_angle = torch.exp(-1j * math.pi * k / L)  # (Lc,)
+            one_minus, one_plus = (
+                2j * torch.sin(math.pi * k / L) * half_angle,
+                2 * torch.cos(math.pi * k / L) * half_angle,
+            )
+            inv_D = (one_minus - one_plus * h * lam[:, :, None]).reciprocal()  # (H, N, Lc) diagonal of T^-1
+            q = torch.einsum("hn,hnk->hk", p.abs() ** 2 + 0j, inv_D)  # (H, Lc) p* D^-1 p
+            gamma = one_plus * h[:, :, 0] / (1 + one_plus * h[:, :, 0] * q)  # (H, Lc)
+            beta = torch.einsum("hn,hnk->hk", ct * p, inv_D)  # (H, Lc) c̃ D^-1 p
+            S += ct * inv_D.sum(-1) - p.conj() * torch.einsum("hk,hnk->hn", beta * gamma, inv_D)  # (H, N)
+        # Right factor (I - Δ/2 A) = I - Δ/2 diag(λ) + Δ/2 p p*, applied to the row vector S.
+        sp = (S * p).sum(-1, keepdim=True)  # (H, 1)
+        C = (S * (1 - h[:, :, 0] * lam) + h[:, :, 0] * sp * p.conj()) / L  # (H, N)
+        return C[:, : N // 2]  # (H, N/2) one of each conjugate pair
+
+    @torch.no_grad()
+    def setup_step(self, force: bool = False) -> None:
+        """Discretise once for `step`: the Woodbury factors of the bilinear step and the true C (complex128).
+
+        Does nothing when the parameters have not changed since the last call, unless `force` (needed only
+        after writes through `param.data`, which no version counter sees).
+        """
+        if self._step.fresh(self) and not force:
+            return
         dt, Lam, P, B, Ct = (t.to(torch.complex128) for t in self._ssm())
         dt = dt.real  # (H,)
-        H, M = Lam.shape
-        N = 2 * M
-        full = [torch.cat([z, z.conj()], dim=-1) for z in (Lam, P, Ct)]  # (H, N) each
-        A = torch.diag_embed(full[0]) - full[1][:, :, None] * full[1].conj()[:, None, :]  # (H, N, N)
-        eye_m = torch.eye(M, dtype=torch.complex128, device=dt.device)
-        U = torch.cat([torch.cat([eye_m, eye_m], 1), torch.cat([-1j * eye_m, 1j * eye_m], 1)], 0) / math.sqrt(
-            2
-        )
-        A_r = (U @ A @ U.conj().T).real  # (H, N, N) real: A is conj-symmetric
-        eye = torch.eye(N, dtype=torch.float64, device=dt.device)
-        half = (dt / 2)[:, None, None]  # (H, 1, 1)
-        dA_r = torch.linalg.solve(eye - half * A_r, eye + half * A_r)  # (H, N, N)
-        dA_L = torch.linalg.matrix_power(dA_r, self.l_max)  # (H, N, N)
-        ct_r = (full[2] @ U.conj().T).real  # (H, N)
-        c_r = torch.linalg.solve((eye - dA_L).transpose(-1, -2), ct_r[..., None])[..., 0]  # (H, N)
-        C = (c_r.to(torch.complex128) @ U)[:, :M]  # (H, N/2) the true C, one of each pair
+        C = self._true_C(dt, Lam, P, Ct)  # (H, N/2)
 
         # Bilinear step x_t = (I - Δ/2 A)^-1 [(I + Δ/2 A) x_{t-1} + Δ B u_t] with A = Λ - P P*:
         # the inverse by Woodbury, (G + Δ/2 P P*)^-1 = G^-1 - G^-1 P coef P* G^-1, G = I - Δ/2 Λ diagonal.
@@ -128,10 +146,9 @@ class S4DPLRKernel(nn.Module):
         z = Dg * dt_ * B  # (H, N/2)
         dB = z - DPcoef * 2 * (P.conj() * z).sum(-1).real[:, None]  # (H, N/2) (I - Δ/2 A)^-1 Δ B
         factors = {
-            "E": E,
-            "halfP": dt_ / 2 * P,
+            "DgE": Dg * E,  # G^-1 (I + Δ/2 Λ)
+            "DghalfP": Dg * dt_ / 2 * P,  # G^-1 Δ/2 P
             "Pc": P.conj(),
-            "Dg": Dg,
             "DPcoef": DPcoef,
             "dB": dB,
             "dC": C,
@@ -150,8 +167,7 @@ class S4DPLRKernel(nn.Module):
             self.setup_step()
         m = self._step.tensors
         q = 2 * torch.einsum("hn,bhn->bh", m["Pc"], state).real  # (B, H) P* x
-        y = m["E"] * state - m["halfP"] * q[..., None]  # (B, H, N/2) (I + Δ/2 A) x
-        z = m["Dg"] * y  # (B, H, N/2)
+        z = m["DgE"] * state - m["DghalfP"] * q[..., None]  # (B, H, N/2) G^-1 (I + Δ/2 A) x
         w = 2 * torch.einsum("hn,bhn->bh", m["Pc"], z).real  # (B, H)
         x = z - m["DPcoef"] * w[..., None] + m["dB"] * u[..., None].to(z.dtype)  # (B, H, N/2)
         return 2 * torch.einsum("hn,bhn->bh", m["dC"], x).real, x

@@ -86,10 +86,13 @@ class S4Layer(nn.Module):
         if self.bidirectional:
             raise ValueError("S4Layer: a bidirectional layer sees the future and has no recurrent step")
 
-    def setup_step(self) -> None:
-        """Discretise the kernel once for `step` (also done automatically when parameters changed)."""
+    def setup_step(self, force: bool = False) -> None:
+        """Discretise the kernel once for `step`; a no-op while the parameters are unchanged, unless `force`.
+
+        `step` also re-discretises by itself when a parameter changed (optimizer step, load_state_dict, .to()).
+        """
         self._check_recurrent()
-        self.kernel.setup_step()
+        self.kernel.setup_step(force)
 
     def default_state(self, batch_size: int, device: torch.device | str | None = None) -> torch.Tensor:
         """Zero recurrent state (B, H, N/2), complex128."""
