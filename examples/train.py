@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import torch
 import transformers
+from huggingface_hub.utils import validate_repo_id
 from transformers import (
     DecisionTransformerConfig,
     DecisionTransformerModel,
@@ -35,6 +36,7 @@ import hf_s4dm  # noqa: F401  (registers the Auto classes)
 from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfig, S4DecisionModel
 from hf_s4dm.data import DecisionTrajectoryCollator, collect, get_metadata, load_episodes, summarize
 from hf_s4dm.envs.specs import get_spec
+from hf_s4dm.hub import push_checkpoint, write_model_card
 from hf_s4dm.training import DecisionTrainer, JsonLogCallback
 
 logger = logging.getLogger("hf_s4dm.train")
@@ -69,7 +71,8 @@ class ModelArguments:
 @dataclass
 class DataArguments:
     dataset: str | None = field(
-        default=None, metadata={"help": "dataset path or id (default: a small Hopper-v5 set collected on first use)"}
+        default=None,
+        metadata={"help": "dataset path or id (default: a small Hopper-v5 set collected on first use)"},
     )
     dataset_config: str | None = field(default=None, metadata={"help": "hub config, e.g. hopper-medium-v2"})
     env_id: str | None = field(
@@ -245,6 +248,8 @@ def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep
         return DecisionTransformerModel(config)
     config = BehaviorCloningConfig(
         **common,
+        hidden_size=model_args.hidden_size,
+        n_layer=model_args.n_layer,
         context_steps=model_args.context_steps,
         dropout=0.1 if model_args.dropout is None else model_args.dropout,
     )
@@ -387,6 +392,14 @@ def main(argv: list[str] | None = None) -> dict:
         data_collator = TracingCollator(collator, data_args.trace_segments, training_args.process_index)
     if eval_dataset is None:
         training_args.eval_strategy = "no"
+    # The checkpoint goes to the hub once, at the end, with this project's model card (below); the Trainer's own
+    # push would upload on every save with a generic card, and needs the network as soon as it starts.
+    push_repo = training_args.hub_model_id if training_args.push_to_hub else None
+    if training_args.push_to_hub and not push_repo:
+        raise ValueError("--push_to_hub needs --hub_model_id OWNER/NAME")
+    if push_repo:
+        validate_repo_id(push_repo)  # a bad id stops here, not after training
+    training_args.push_to_hub = False
     trainer = DecisionTrainer(
         model=model,
         args=training_args,
@@ -417,6 +430,19 @@ def main(argv: list[str] | None = None) -> dict:
     trainer.log_metrics("final", metrics)
     trainer.save_metrics("final", metrics)
     if trainer.is_world_process_zero():
+        with open(os.path.join(training_args.output_dir, "training_args.json"), "w", encoding="utf-8") as f:
+            json.dump(training_args.to_dict(), f, indent=2, default=str)
+        card = write_model_card(training_args.output_dir, dataset_id=dataset_id)
+        logger.info("model card: %s", card)
+        if push_repo:
+            url = push_checkpoint(
+                training_args.output_dir,
+                push_repo,
+                token=training_args.hub_token,
+                private=bool(training_args.hub_private_repo),
+                dataset_id=dataset_id,
+            )
+            logger.info("pushed to %s", url)
         final = {
             "checkpoint": os.path.abspath(training_args.output_dir),
             "model_type": model_args.model_type,

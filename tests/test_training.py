@@ -138,3 +138,31 @@ def test_bad_arguments_stop_before_training(minari_dir, tmp_path, extra, message
     with pytest.raises((ValueError, FileNotFoundError), match=message):
         main(base_args(out, "s4dm", 5) + extra)
     assert not (out / "log.jsonl").exists() and not (out / "model.safetensors").exists()
+
+
+def test_push_to_hub_uploads_the_checkpoint_with_its_card(minari_dir, tmp_path, monkeypatch):
+    """`--push_to_hub --hub_model_id` uploads once, at the end, with the rendered card; only HTTP is mocked."""
+    from huggingface_hub import HfApi, RepoUrl
+
+    calls = {}
+
+    def create_repo(self, repo_id, **kw):
+        calls["repo"] = repo_id
+        return RepoUrl(f"https://huggingface.co/{repo_id}")
+
+    monkeypatch.setattr(HfApi, "create_repo", create_repo)
+    monkeypatch.setattr(HfApi, "upload_folder", lambda self, **kw: calls.setdefault("upload", kw))
+    out = tmp_path / "push"
+    main(base_args(out, "bc", 6) + ["--eval_strategy", "no", "--save_strategy", "no", "--push_to_hub", "true",
+                                    "--hub_model_id", "someone/bc-hopper"])  # fmt: skip
+    assert calls["repo"] == "someone/bc-hopper"
+    assert Path(calls["upload"]["folder_path"]) == out and calls["upload"]["repo_id"] == "someone/bc-hopper"
+    card = (out / "README.md").read_text()
+    assert "reinforcement-learning" in card and "Hopper-v5" in card
+
+
+def test_bad_hub_id_stops_before_training(minari_dir, tmp_path):
+    out = tmp_path / "badhub"
+    with pytest.raises(ValueError):
+        main(base_args(out, "bc", 5) + ["--push_to_hub", "true", "--hub_model_id", "not a repo id!"])
+    assert not (out / "log.jsonl").exists()
