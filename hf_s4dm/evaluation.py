@@ -4,12 +4,19 @@ Many episodes run at once in a `gymnasium.vector.SyncVectorEnv`, with one batche
 step. Episode i is seeded `seed + i`. The target return is reduced by each reward (ρ' = ρ − r, seed 000).
 S4DM (and BC) act through their recurrent `step` over the whole episode (`context="recurrent"`); any model can
 act over a sliding window of its last K steps (`context=K`), which is how the Decision Transformer acts.
+
+Fetch success at a horizon H (seed 001, Table 2: H = 50 and 100) is "the achieved goal came within 0.05 of the
+desired goal at some step t < H", not "is within 0.05 at step H − 1". Seed 001 measures "trials which are able
+to successfully reach the goal state"; reaching it is what the task asks, and the "some step" reading makes
+success at 50 and at 100 two readings of one 100-step rollout, with success_50 <= success_100 by construction.
+`success_rate()` with no horizon keeps the final-step reading for reference.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -20,6 +27,9 @@ from tqdm.auto import tqdm
 
 from .envs.make import make_env
 from .envs.specs import get_spec, normalized_score, seed_normalized_score
+
+# Fetch success is reported at these horizons (seed 001, Table 2) whenever the rollout ran at least that long.
+SUCCESS_HORIZONS = (50, 100)
 
 
 @dataclass
@@ -44,14 +54,16 @@ class EvaluationResult:
     context: str
     episodes: list[EpisodeRecord] = field(default_factory=list)
     wall_time_s: float = 0.0
+    max_episode_steps: int | None = None  # the rollout horizon; None: the spec's
 
     @property
     def returns(self) -> np.ndarray:
         return np.array([e.episode_return for e in self.episodes], dtype=np.float64)
 
     def success_rate(self, horizon: int | None = None) -> float | None:
-        """Fraction of episodes within 0.05 of the goal at the last step (`horizon=None`), or at some step
-        before `horizon` (seed 001 reports horizons 50 and 100)."""
+        """Fraction of episodes within 0.05 of the goal at some step t < `horizon` (seed 001's success at 50
+        and 100 steps), or at the episode's last step (`horizon=None`). None for environments without success.
+        """
         if not self.episodes or self.episodes[0].success is None:
             return None
         if horizon is None:
@@ -63,6 +75,9 @@ class EvaluationResult:
         )
 
     def aggregates(self) -> dict[str, float | None]:
+        """Episode count, return mean / std / s.e., mean length, fault count; for MuJoCo the D4RL-normalised
+        score (mean and s.e.) and the seed-expert-normalised score; for Fetch the final-step success rate and
+        `success_rate_50` / `success_rate_100` for each horizon the rollout reached."""
         r = self.returns
         n = len(r)
         std = float(r.std(ddof=1)) if n > 1 else 0.0
@@ -82,6 +97,10 @@ class EvaluationResult:
             out["seed_normalized_score"] = float(np.mean(seed_normalized_score(self.env_id, r)))
         if spec.family == "fetch":
             out["success_rate"] = self.success_rate()
+            horizon = self.max_episode_steps or spec.max_episode_steps
+            for h in SUCCESS_HORIZONS:
+                if horizon >= h:
+                    out[f"success_rate_{h}"] = self.success_rate(h)
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -90,6 +109,7 @@ class EvaluationResult:
             "model_type": self.model_type,
             "target_return": self.target_return,
             "context": self.context,
+            "max_episode_steps": self.max_episode_steps,
             "wall_time_s": self.wall_time_s,
             "aggregates": self.aggregates(),
             "episodes": [asdict(e) for e in self.episodes],
@@ -204,6 +224,7 @@ def evaluate(
     reward_type: str | None = None,
     progress: bool = True,
     num_threads: int | None = 1,
+    env_fn: Callable[[], gym.Env] | None = None,
 ) -> EvaluationResult:
     """Roll out `model` for `n_episodes` seeded episodes (seed + i) at once; returns the records and aggregates.
 
@@ -211,7 +232,10 @@ def evaluate(
     the spec's high target. `context`: "auto" (recurrent for S4DM and BC, a 20-step window for DT),
     "recurrent", or an int K for a K-step window. `num_threads` bounds torch's intra-op threads during the
     rollout (None: leave as is): per-step model calls work on tiny tensors, where thread synchronisation costs
-    more than it saves, and the simulator runs on the main thread anyway.
+    more than it saves, and the simulator runs on the main thread anyway. `env_fn` builds one copy of the
+    environment (default: `make_env` of the spec with the horizon and reward type); each copy is wrapped in
+    `FaultTolerantEnv`, so a copy that raises or goes non-finite ends only its own episode. Fetch success is
+    recorded at every step, so `max_episode_steps=100` gives success at both 50 and 100 steps.
     """
     kind = model_kind(model)
     config = model.config
@@ -224,8 +248,15 @@ def evaluate(
             f"evaluate: model expects state_dim={config.state_dim}, act_dim={config.act_dim} but {spec.env_id} "
             f"has state_dim={spec.state_dim}, act_dim={spec.act_dim}"
         )
-    if not isinstance(n_episodes, int) or n_episodes < 1:
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or n_episodes < 1:
         raise ValueError(f"evaluate: n_episodes must be a positive integer, got {n_episodes!r}")
+    if max_episode_steps is not None and (
+        isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1
+    ):
+        raise ValueError(
+            f"evaluate: max_episode_steps must be a positive integer or None (default {spec.max_episode_steps} "
+            f"for {spec.env_id}), got {max_episode_steps!r}"
+        )
     if context == "auto":
         context = 20 if kind == "dt" else "recurrent"
     if context == "recurrent" and kind == "dt":
@@ -246,9 +277,13 @@ def evaluate(
     norm = _Normalizer(config, spec.state_dim, device)
     max_ep_len = getattr(config, "max_ep_len", 4096)
     horizon = max_episode_steps or spec.max_episode_steps
+    if env_fn is None:
+
+        def env_fn() -> gym.Env:
+            return make_env(spec.env_id, max_episode_steps=horizon, **env_kwargs)
+
     venv = gym.vector.SyncVectorEnv(
-        [lambda: FaultTolerantEnv(make_env(spec.env_id, max_episode_steps=horizon, **env_kwargs))]
-        * n_episodes,
+        [lambda: FaultTolerantEnv(env_fn())] * n_episodes,
         autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP,
     )
     records = [EpisodeRecord(seed=seed + i) for i in range(n_episodes)]
@@ -299,4 +334,5 @@ def evaluate(
         context=str(context),
         episodes=records,
         wall_time_s=time.perf_counter() - start,
+        max_episode_steps=horizon,
     )

@@ -1,0 +1,230 @@
+"""Evaluation: rollouts of untrained S4DM, DT and BC in real Hopper-v5 and FetchReach-v4, the D4RL-normalised
+score, Fetch success at horizons 50 and 100, recurrent vs windowed S4DM, and faults inside the environment."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from transformers import AutoModel, DecisionTransformerConfig, DecisionTransformerModel
+
+import hf_s4dm  # noqa: F401  (registers the Auto classes)
+from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfig, S4DecisionModel
+from hf_s4dm.envs.experts import get_expert
+from hf_s4dm.envs.make import make_env
+from hf_s4dm.envs.specs import get_spec
+from hf_s4dm.evaluation import EvaluationResult, evaluate
+
+# D4RL reference returns for hopper (d4rl/infos.py), written out here so the test checks the specs too.
+HOPPER_D4RL_RANDOM, HOPPER_D4RL_EXPERT = -20.272305, 3234.3
+HOPPER_SEED_EXPERT = 3511.0
+
+
+def tiny_model(kind: str, env_id: str):
+    spec = get_spec(env_id)
+    common = dict(state_dim=spec.state_dim, act_dim=spec.act_dim, max_ep_len=1000)
+    if kind == "s4dm":
+        return S4DecisionModel(
+            S4DecisionConfig(
+                **common, hidden_size=32, n_layer=1, d_state=16, max_length=64, env_id=spec.env_id
+            )
+        )
+    if kind == "dt":
+        return DecisionTransformerModel(
+            DecisionTransformerConfig(
+                **common, hidden_size=32, n_layer=1, n_head=1, n_positions=192, env_id=spec.env_id
+            )
+        )
+    return BehaviorCloningModel(
+        BehaviorCloningConfig(**common, hidden_size=32, n_layer=1, env_id=spec.env_id)
+    )
+
+
+class RecordSteps(gym.Wrapper):
+    """Keeps every action the evaluator sent and every `is_success` the env returned, for the test to recount."""
+
+    def __init__(self, env: gym.Env, log: list) -> None:
+        super().__init__(env)
+        self.log = log
+
+    def reset(self, **kwargs):
+        self.episode = {"actions": [], "is_success": []}
+        self.log.append(self.episode)
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.episode["actions"].append(np.array(action, dtype=np.float64))
+        if "is_success" in info:
+            self.episode["is_success"].append(bool(info["is_success"]))
+        return obs, reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "FetchReach-v4"])
+@pytest.mark.parametrize("kind", ["s4dm", "dt", "bc"])
+def test_untrained_models_give_well_formed_records(tmp_path, kind, env_id):
+    tiny_model(kind, env_id).save_pretrained(tmp_path)
+    model = AutoModel.from_pretrained(tmp_path)  # what the CLI evaluates
+    spec = get_spec(env_id)
+    horizon = 100 if spec.family == "fetch" else 40
+    result = evaluate(model, env_id=env_id, n_episodes=3, seed=7, max_episode_steps=horizon, progress=False)
+    assert result.model_type == kind and result.env_id == spec.env_id
+    assert [e.seed for e in result.episodes] == [7, 8, 9]
+    for e in result.episodes:
+        assert 1 <= e.length <= horizon and math.isfinite(e.episode_return) and e.fault is None
+        if spec.family == "fetch":
+            assert e.length == horizon  # Fetch never terminates early: only the time limit ends it
+            assert isinstance(e.success, bool)
+            assert e.first_success_step is None or 0 <= e.first_success_step < e.length
+        else:
+            assert e.success is None and e.first_success_step is None
+    agg = result.aggregates()
+    returns = np.array([e.episode_return for e in result.episodes])
+    assert agg["episodes"] == 3 and agg["faults"] == 0
+    assert agg["return_mean"] == pytest.approx(returns.mean())
+    assert agg["return_sem"] == pytest.approx(returns.std(ddof=1) / math.sqrt(3))
+    if spec.family == "fetch":
+        assert agg["success_rate_50"] <= agg["success_rate_100"]
+        assert "normalized_score" not in agg
+    else:
+        assert "success_rate" not in agg and "success_rate_50" not in agg
+    d = result.to_dict()
+    assert d["aggregates"] == agg and len(d["episodes"]) == 3 and d["max_episode_steps"] == horizon
+
+
+def test_normalized_score_uses_the_d4rl_reference_returns():
+    result = evaluate(tiny_model("bc", "Hopper-v5"), n_episodes=3, max_episode_steps=30, progress=False)
+    r = result.returns
+    scores = 100 * (r - HOPPER_D4RL_RANDOM) / (HOPPER_D4RL_EXPERT - HOPPER_D4RL_RANDOM)
+    agg = result.aggregates()
+    assert agg["normalized_score"] == pytest.approx(scores.mean())
+    assert agg["normalized_score_sem"] == pytest.approx(scores.std(ddof=1) / math.sqrt(3))
+    seed_scores = 100 * (r - HOPPER_D4RL_RANDOM) / (HOPPER_SEED_EXPERT - HOPPER_D4RL_RANDOM)
+    assert agg["seed_normalized_score"] == pytest.approx(seed_scores.mean())
+    # a return equal to the D4RL expert return scores 100, the random one 0
+    fake = EvaluationResult("Hopper-v5", "bc", 3600.0, "recurrent")
+    fake.episodes = [type(result.episodes[0])(seed=0, episode_return=HOPPER_D4RL_EXPERT, length=1000)]
+    assert fake.aggregates()["normalized_score"] == pytest.approx(100.0)
+
+
+class SteerToGoal(gym.Wrapper):
+    """Replaces the model's action by the scripted Reach expert's, scaled by `gain`: with a small gain the
+    gripper crawls, so episodes reach the goal early, late (between steps 50 and 100) or never."""
+
+    def __init__(self, env: gym.Env, gain: float) -> None:
+        super().__init__(env)
+        self.gain, self.expert, self.obs = gain, get_expert("FetchReach-v4"), None
+
+    def reset(self, **kwargs):
+        self.obs, info = self.env.reset(**kwargs)
+        return self.obs, info
+
+    def step(self, action):
+        self.obs, *rest = self.env.step(self.gain * self.expert(self.obs))
+        return (self.obs, *rest)
+
+
+def test_success_at_50_and_100_are_recounted_from_the_steps():
+    gains = iter([1.0, 0.05, 0.03, 0.025, 0.0])
+    log: list = []
+
+    def env_fn():
+        env = make_env("FetchReach-v4", max_episode_steps=100)
+        return SteerToGoal(RecordSteps(env, log), next(gains))
+
+    result = evaluate(
+        tiny_model("s4dm", "FetchReach-v4"),
+        n_episodes=5,
+        max_episode_steps=100,
+        env_fn=env_fn,
+        progress=False,
+    )
+    per_episode = [ep["is_success"] for ep in log[:5]]  # the first reset of each copy = its episode
+    assert all(len(s) == 100 for s in per_episode)
+    agg = result.aggregates()
+    for h in (50, 100):
+        assert agg[f"success_rate_{h}"] == pytest.approx(np.mean([any(s[:h]) for s in per_episode]))
+    assert agg["success_rate"] == pytest.approx(np.mean([s[-1] for s in per_episode]))
+    assert agg["success_rate_50"] <= agg["success_rate_100"]
+    assert 0 < agg["success_rate_50"] < agg["success_rate_100"] < 1  # the gains spread the episodes out
+    for e, s in zip(result.episodes, per_episode):
+        assert e.first_success_step == (s.index(True) if any(s) else None)
+    # the 50-step protocol has no success at 100
+    short = evaluate(tiny_model("bc", "FetchReach-v4"), n_episodes=2, progress=False).aggregates()
+    assert "success_rate_50" in short and "success_rate_100" not in short
+
+
+def test_recurrent_and_window_choose_the_same_first_k_actions():
+    K = 8
+    model = tiny_model("s4dm", "Hopper-v5")
+    actions = {}
+    for context in ("recurrent", K):
+        log: list = []
+        evaluate(
+            model,
+            n_episodes=3,
+            seed=3,
+            context=context,
+            max_episode_steps=K,
+            env_fn=lambda log=log: RecordSteps(make_env("Hopper-v5", max_episode_steps=K), log),
+            progress=False,
+        )
+        actions[context] = [np.stack(ep["actions"]) for ep in log[:3]]
+    for rec, win in zip(actions["recurrent"], actions[K]):
+        assert rec.shape == win.shape == (K, 3)
+        np.testing.assert_allclose(rec, win, atol=1e-4)
+    assert not np.allclose(actions["recurrent"][0][0], actions["recurrent"][0][1])  # the actions do change
+
+
+class Breaks(gym.Wrapper):
+    """Raises inside `step` (how="raise") or returns a NaN state (how="nan") at step `at` of each episode."""
+
+    def __init__(self, env: gym.Env, how: str | None, at: int = 3) -> None:
+        super().__init__(env)
+        self.how, self.at, self.t = how, at, 0
+
+    def reset(self, **kwargs):
+        self.t = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.t += 1
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.t == self.at and self.how == "raise":
+            raise RuntimeError("mujoco: simulation became unstable (test fault)")
+        if self.t == self.at and self.how == "nan":
+            obs = np.full_like(obs, np.nan)
+        return obs, reward, terminated, truncated, info
+
+
+def test_a_fault_ends_its_episode_only():
+    hows = iter([None, "raise", None, "nan"])
+
+    def env_fn():
+        return Breaks(make_env("FetchReach-v4", max_episode_steps=20), next(hows))
+
+    result = evaluate(tiny_model("dt", "FetchReach-v4"), n_episodes=4, env_fn=env_fn, progress=False)
+    ok0, raised, ok2, nan = result.episodes
+    assert raised.length == 3 and "RuntimeError" in raised.fault and "test fault" in raised.fault
+    assert nan.length == 3 and "non-finite" in nan.fault
+    assert ok0.fault is None and ok2.fault is None and ok0.length == ok2.length == 20
+    assert all(math.isfinite(e.episode_return) for e in result.episodes)
+    assert result.aggregates()["faults"] == 2
+
+
+def test_bad_arguments_say_what_is_wrong():
+    fetch = tiny_model("bc", "FetchReach-v4")
+    with pytest.raises(ValueError, match="state_dim=16.*Hopper-v5"):
+        evaluate(fetch, env_id="Hopper-v5", n_episodes=1, progress=False)
+    with pytest.raises(ValueError, match="n_episodes"):
+        evaluate(fetch, n_episodes=0, progress=False)
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        evaluate(fetch, n_episodes=1, max_episode_steps=-5, progress=False)
+    with pytest.raises(ValueError, match="context"):
+        evaluate(fetch, n_episodes=1, context="window", progress=False)
+    with pytest.raises(ValueError, match="no recurrent mode"):
+        evaluate(tiny_model("dt", "Hopper-v5"), env_id="Hopper-v5", context="recurrent", progress=False)
+    with pytest.raises(ValueError, match="unknown environment"):
+        evaluate(fetch, env_id="Pong-v5", progress=False)
