@@ -425,8 +425,11 @@ def main(argv: list[str] | None = None) -> dict:
     trainer.save_model()  # config.json (with normalisation, scale, env id, targets) + model.safetensors
     trainer.save_state()
     metrics = dict(result.metrics)
-    if rollout_kwargs is not None:
+    last_eval = [h for h in trainer.state.log_history if "eval_return_mean" in h]
+    if rollout_kwargs is not None and (not last_eval or last_eval[-1].get("step") != trainer.state.global_step):
         metrics.update(trainer.evaluate())
+    elif last_eval:  # the last periodic evaluation ran at the final step: report it instead of repeating it
+        metrics.update({k: v for k, v in last_eval[-1].items() if k.startswith("eval_")})
     trainer.log_metrics("final", metrics)
     trainer.save_metrics("final", metrics)
     if trainer.is_world_process_zero():

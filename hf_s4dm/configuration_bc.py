@@ -33,7 +33,6 @@ class BehaviorCloningConfig(PreTrainedConfig):
     activation: str = "relu"
     action_tanh: bool = True
     max_ep_len: int = 4096
-    initializer_range: float = 0.02
     state_mean: list[float] | None = None
     state_std: list[float] | None = None
     return_scale: float | int = 1000.0
