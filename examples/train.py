@@ -426,7 +426,9 @@ def main(argv: list[str] | None = None) -> dict:
     trainer.save_state()
     metrics = dict(result.metrics)
     last_eval = [h for h in trainer.state.log_history if "eval_return_mean" in h]
-    if rollout_kwargs is not None and (not last_eval or last_eval[-1].get("step") != trainer.state.global_step):
+    if rollout_kwargs is not None and (
+        not last_eval or last_eval[-1].get("step") != trainer.state.global_step
+    ):
         metrics.update(trainer.evaluate())
     elif last_eval:  # the last periodic evaluation ran at the final step: report it instead of repeating it
         metrics.update({k: v for k, v in last_eval[-1].items() if k.startswith("eval_")})
