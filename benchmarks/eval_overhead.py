@@ -1,0 +1,108 @@
+"""Evaluation overhead: 10 vectorised Hopper-v5 episodes driven by S4DM (recurrent `step`) beside the same
+number of pure simulator steps with random actions.
+
+    python benchmarks/eval_overhead.py [--episodes 10] [--checkpoint DIR] [--hidden-size 128 --n-layer 3]
+
+The evaluation runs `hf_s4dm.evaluation.evaluate` (one SyncVectorEnv of `--episodes` copies, one batched model
+call per step). The baselines step Hopper-v5 with uniformly random actions, with no model: (a) one env for as
+many steps as the evaluation's episodes took in total, (b) the same SyncVectorEnv for as many vector steps as
+the evaluation made (finished copies keep stepping until the last episode ends, as in the evaluation).
+Without `--checkpoint` the model is an untrained DT-sized S4DM, whose episodes end early (the hopper falls).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from hf_s4dm import S4DecisionConfig, S4DecisionModel
+from hf_s4dm.envs.make import make_env
+from hf_s4dm.evaluation import evaluate
+
+ENV_ID = "Hopper-v5"
+
+
+def single_env_steps(n_steps: int, seed: int) -> float:
+    """Seconds for `n_steps` random-action steps of one Hopper-v5, resetting when an episode ends."""
+    env = make_env(ENV_ID)
+    env.action_space.seed(seed)
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for _ in range(n_steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    elapsed = time.perf_counter() - start
+    env.close()
+    return elapsed
+
+
+def vector_env_steps(n_envs: int, n_vector_steps: int, seed: int) -> float:
+    """Seconds for `n_vector_steps` random-action steps of a SyncVectorEnv of `n_envs` Hopper-v5 copies."""
+    venv = gym.vector.SyncVectorEnv([lambda: make_env(ENV_ID)] * n_envs)
+    venv.action_space.seed(seed)
+    venv.reset(seed=[seed + i for i in range(n_envs)])
+    start = time.perf_counter()
+    for _ in range(n_vector_steps):
+        venv.step(venv.action_space.sample())
+    elapsed = time.perf_counter() - start
+    venv.close()
+    return elapsed
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--checkpoint", default=None, help="a saved S4DM (default: an untrained one)")
+    parser.add_argument("--hidden-size", type=int, default=128)
+    parser.add_argument("--n-layer", type=int, default=3)
+    parser.add_argument("--d-state", type=int, default=64)
+    parser.add_argument("--mode", default="dplr", help="dplr | diag")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    torch.manual_seed(args.seed)
+    if args.checkpoint:
+        from hf_s4dm.evaluation_cli import load_checkpoint
+
+        model = load_checkpoint(args.checkpoint)
+    else:
+        init = "legs" if args.mode == "dplr" else "lin"
+        model = S4DecisionModel(
+            S4DecisionConfig(
+                state_dim=11,
+                act_dim=3,
+                hidden_size=args.hidden_size,
+                n_layer=args.n_layer,
+                d_state=args.d_state,
+                mode=args.mode,
+                init=init,
+                env_id=ENV_ID,
+            )
+        )
+    evaluate(model, env_id=ENV_ID, n_episodes=2, max_episode_steps=5, progress=False)  # warm-up
+    result = evaluate(
+        model, env_id=ENV_ID, n_episodes=args.episodes, seed=args.seed, context="recurrent", progress=False
+    )
+    lengths = np.array([e.length for e in result.episodes])
+    n_steps, n_vector_steps = int(lengths.sum()), int(lengths.max())
+    single = single_env_steps(n_steps, args.seed)
+    vector = vector_env_steps(args.episodes, n_vector_steps, args.seed)
+    rows = [
+        (f"S4DM evaluation ({args.episodes} episodes, recurrent)", result.wall_time_s, n_steps),
+        (f"Hopper-v5, 1 env, {n_steps} random steps", single, n_steps),
+        (f"Hopper-v5, SyncVectorEnv x{args.episodes}, {n_vector_steps} random steps", vector, n_vector_steps),
+    ]
+    print(f"episode lengths: {lengths.tolist()} (mean return {result.returns.mean():.1f})")
+    print(f"{'what':<62} {'wall s':>8} {'steps':>7} {'ratio':>7}")
+    for name, seconds, steps in rows:
+        print(f"{name:<62} {seconds:>8.3f} {steps:>7d} {result.wall_time_s / seconds:>7.1f}")
+    print("ratio = evaluation wall time / this row's wall time")
+    return {"evaluation_s": result.wall_time_s, "single_env_s": single, "vector_env_s": vector}
+
+
+if __name__ == "__main__":
+    main()
