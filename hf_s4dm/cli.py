@@ -11,6 +11,7 @@ _COMMAND_MODULES = (
     "hf_s4dm.demo",
     "hf_s4dm.data.cli",
     "hf_s4dm.envs.cli",
+    "hf_s4dm.evaluation_cli",
 )
 
 

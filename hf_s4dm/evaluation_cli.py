@@ -207,17 +207,20 @@ def _context(value: str) -> str | int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    doc = evaluate_checkpoints(
-        args.checkpoints,
-        n_episodes=args.episodes,
-        targets=args.targets,
-        seed=args.seed,
-        context=args.context,
-        max_episode_steps=args.max_episode_steps,
-        env_id=args.env_id,
-        out=args.out,
-        progress=not args.no_progress,
-    )
+    try:
+        doc = evaluate_checkpoints(
+            args.checkpoints,
+            n_episodes=args.episodes,
+            targets=args.targets,
+            seed=args.seed,
+            context=args.context,
+            max_episode_steps=args.max_episode_steps,
+            env_id=args.env_id,
+            out=args.out,
+            progress=not args.no_progress,
+        )
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"hf-s4dm evaluate: {e}") from None
     for r in doc["results"]:
         agg = r["aggregates"]
         extra = "".join(
@@ -237,7 +240,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from .report import write_report
 
-    path = write_report(args.runs, args.out)
+    try:
+        path = write_report(args.runs, args.out)
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"hf-s4dm report: {e}") from None
     print(f"wrote {path} and its plots")
     return 0
 
