@@ -471,5 +471,4 @@ def _fmt(x) -> str:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     main()

@@ -1,5 +1,6 @@
-"""Environments: specs, Fetch wrappers, policies (random, mixtures, scripted experts)."""
+"""Environments: specs, Fetch wrappers, policies (random, mixtures, scripted experts, SAC behaviour actors)."""
 
+from .behavior import BehaviorPolicy, evaluate_behavior_policy, list_snapshots, load_behavior_policy
 from .experts import ExpertRollouts, FetchExpert, expert_env_ids, get_expert, rollout_expert
 from .fetch import (
     DISTANCE_THRESHOLD,
@@ -13,6 +14,10 @@ from .policies import MixturePolicy, Policy, RandomPolicy
 from .specs import EnvSpec, all_specs, get_spec, known_env_ids, normalized_score, seed_normalized_score
 
 __all__ = [
+    "BehaviorPolicy",
+    "evaluate_behavior_policy",
+    "list_snapshots",
+    "load_behavior_policy",
     "DISTANCE_THRESHOLD",
     "EnvSpec",
     "ExpertRollouts",
