@@ -279,11 +279,11 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
             a = self.embed_action(prev_actions) if cache.prev_timesteps is not None else torch.zeros_like(s)
             tokens = [r + s + a - time]
 
-        for token in tokens:
-            x = self.embed_ln(token)  # (B, H)
-            for i, block in enumerate(self.blocks):
-                x, cache.layer_states[i] = block.step(x, cache.layer_states[i])
-        x = self.final_ln(x)  # the last token is s_t (interleaved) or the fused step token
+        # the step's tokens go through each block as one run: position-wise work once, the recurrence per token
+        x = self.embed_ln(torch.stack(tokens, dim=1))  # (B, c, H), c = 1..3
+        for i, block in enumerate(self.blocks):
+            x, cache.layer_states[i] = block.step(x, cache.layer_states[i])  # (B, c, H)
+        x = self.final_ln(x[:, -1])  # the last token is s_t (interleaved) or the fused step token  (B, H)
         cache.prev_timesteps = timesteps
         cache.steps += 1
         return self.predict_action(x), cache

@@ -77,10 +77,11 @@ class S4Block(nn.Module):
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One token x (B, H) -> (y (B, H), new state); equals `forward` position by position in eval mode.
+        """One token x (B, H), or a run of consecutive tokens (B, c, H) -> (y of the same shape, new state);
+        equals `forward` position by position in eval mode. The position-wise work of a run is done at once.
 
         Inference only (no autograd). Call `eval()` first: dropout would otherwise act on single tokens.
         """
-        z = self.norm(x) if self.prenorm else x  # (B, H)
-        y, state = self.layer.step(z, state)  # (B, H)
+        z = self.norm(x) if self.prenorm else x  # (B, [c,] H)
+        y, state = self.layer.step(z, state)  # (B, [c,] H)
         return self._after_ssm(y, x), state

@@ -98,10 +98,17 @@ class S4DKernel(nn.Module):
 
     @torch.no_grad()
     def step(self, u: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One token: x_t = dA x_{t-1} + dB u_t, y_t = 2 Re(C x_t). Returns (y (B, H), x_t (B, H, N/2))."""
+        """Consecutive tokens u (B, c, H): x_t = dA x_{t-1} + dB u_t, y_t = 2 Re(C x_t) for each.
+
+        Returns (y (B, c, H), x after the last token (B, H, N/2)).
+        """
         if not self._step.fresh(self):  # never set up, or a parameter changed since: stale matrices are wrong
             self.setup_step()
         m = self._step.tensors
-        x = m["dA"] * state + m["dB"] * u[..., None].to(m["dB"].dtype)  # (B, H, N/2)
-        y = 2 * torch.einsum("hn,bhn->bh", m["dC"], x).real  # (B, H)
-        return y, x
+        dA, dC = m["dA"], m["dC"]
+        Bu = m["dB"] * u[..., None].to(m["dB"].dtype)  # (B, c, H, N/2)
+        ys = []
+        for j in range(u.shape[1]):
+            state = dA * state + Bu[:, j]  # (B, H, N/2)
+            ys.append((dC * state).sum(-1).real)  # (B, H)
+        return 2 * torch.stack(ys, dim=1), state  # (B, c, H)

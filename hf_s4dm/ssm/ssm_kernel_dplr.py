@@ -162,12 +162,20 @@ class S4DPLRKernel(nn.Module):
 
     @torch.no_grad()
     def step(self, u: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One bilinear step in O(H·N). Returns (y = C x_t (B, H), x_t (B, H, N/2))."""
+        """Consecutive tokens u (B, c, H), one bilinear step of O(H·N) each.
+
+        Returns (y = C x_t (B, c, H), x after the last token (B, H, N/2)).
+        """
         if not self._step.fresh(self):  # never set up, or a parameter changed since: stale matrices are wrong
             self.setup_step()
         m = self._step.tensors
-        q = 2 * torch.einsum("hn,bhn->bh", m["Pc"], state).real  # (B, H) P* x
-        z = m["DgE"] * state - m["DghalfP"] * q[..., None]  # (B, H, N/2) G^-1 (I + Δ/2 A) x
-        w = 2 * torch.einsum("hn,bhn->bh", m["Pc"], z).real  # (B, H)
-        x = z - m["DPcoef"] * w[..., None] + m["dB"] * u[..., None].to(z.dtype)  # (B, H, N/2)
-        return 2 * torch.einsum("hn,bhn->bh", m["dC"], x).real, x
+        Pc, DgE, DghalfP, DPcoef, dC = m["Pc"], m["DgE"], m["DghalfP"], m["DPcoef"], m["dC"]
+        Bu = m["dB"] * u[..., None].to(m["dB"].dtype)  # (B, c, H, N/2)
+        ys = []
+        for j in range(u.shape[1]):
+            q = 2 * (Pc * state).sum(-1).real  # (B, H) P* x
+            z = DgE * state - DghalfP * q[..., None]  # (B, H, N/2) G^-1 (I + Δ/2 A) x
+            w = 2 * (Pc * z).sum(-1).real  # (B, H)
+            state = z - DPcoef * w[..., None] + Bu[:, j]  # (B, H, N/2)
+            ys.append((dC * state).sum(-1).real)  # (B, H)
+        return 2 * torch.stack(ys, dim=1), state  # (B, c, H)

@@ -101,17 +101,23 @@ class S4Layer(nn.Module):
 
     @torch.no_grad()
     def step(self, u: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One token u (B, H) -> (y (B, H), new state); equals `forward` position by position. Inference only."""
+        """One token u (B, H), or a run of consecutive tokens (B, c, H) -> (y of the same shape, new state);
+        equals `forward` position by position. Inference only."""
         self._check_recurrent()
-        if u.dim() != 2 or u.shape[-1] != self.d_model:
+        single = u.dim() == 2
+        if single:
+            u = u[:, None]  # (B, 1, H)
+        if u.dim() != 3 or u.shape[-1] != self.d_model:
             raise ValueError(
-                f"S4Layer.step: input must be (batch, d_model={self.d_model}), got {tuple(u.shape)}"
+                f"S4Layer.step: input must be (batch, d_model={self.d_model}) or (batch, tokens, d_model), "
+                f"got {tuple(u.shape)}"
             )
         if state.shape != (u.shape[0], self.d_model, self.d_state // 2):
             raise ValueError(
                 f"S4Layer.step: state must be {(u.shape[0], self.d_model, self.d_state // 2)} "
                 f"(from default_state), got {tuple(state.shape)}"
             )
-        x = u.float()  # (B, H)
-        y, state = self.kernel.step(x, state)  # (B, H), (B, H, N/2)
-        return (y + x * self.D).to(u.dtype), state
+        x = u.float()  # (B, c, H)
+        y, state = self.kernel.step(x, state)  # (B, c, H), (B, H, N/2)
+        y = (y + x * self.D).to(u.dtype)  # (B, c, H)
+        return (y[:, 0] if single else y), state
