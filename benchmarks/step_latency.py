@@ -1,0 +1,114 @@
+"""Per-step action latency inside a rollout: S4DM `step` against the stock Decision Transformer.
+
+    python benchmarks/step_latency.py [--batch 1 16] [--t 10 100 1000] [--threads 1] [--device cpu]
+
+Both models at hidden 128, 3 layers (DT: 1 head). For each episode position t it times one action: S4DM's
+recurrent `step` with its cache already advanced to t, DT over its last K = 20 steps, and DT over the whole
+history (t + 1 steps). Everything runs in one process, so the printed ratios hold even where absolute times
+drift on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from transformers import DecisionTransformerConfig, DecisionTransformerModel
+
+from hf_s4dm import S4DecisionConfig, S4DecisionModel
+
+STATE_DIM, ACT_DIM, K = 11, 3, 20
+
+
+def timed(fn, repeats: int, device: torch.device) -> float:
+    """Median seconds of `fn()` over `repeats` calls, after two warm-up calls."""
+    for _ in range(2):
+        fn()
+    samples = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        samples.append(time.perf_counter() - start)
+    return sorted(samples)[len(samples) // 2]
+
+
+def dt_call(model: DecisionTransformerModel, B: int, L: int, device: torch.device):
+    batch = {
+        "states": torch.randn(B, L, STATE_DIM, device=device),
+        "actions": torch.randn(B, L, ACT_DIM, device=device),
+        "rewards": torch.zeros(B, L, 1, device=device),
+        "returns_to_go": torch.randn(B, L, 1, device=device),
+        "timesteps": torch.arange(L, device=device).repeat(B, 1),
+        "attention_mask": torch.ones(B, L, dtype=torch.long, device=device),
+    }
+    return lambda: model(**batch)
+
+
+def s4_call(model: S4DecisionModel, B: int, t: int, device: torch.device):
+    """A `step` call at position t: the cache is advanced through t steps first (not timed)."""
+    s, r = torch.randn(B, STATE_DIM, device=device), torch.randn(B, 1, device=device)
+    action, cache = None, None
+    for i in range(t):
+        action, cache = model.step(s, r, torch.full((B,), i, device=device), prev_actions=action, cache=cache)
+    steps = torch.full((B,), t, device=device)
+
+    def call():
+        # the same position every call: the work per step does not depend on the cache's contents
+        model.step(s, r, steps, prev_actions=action, cache=_copy(cache))
+
+    return call
+
+
+def _copy(cache):
+    if cache is None:
+        return None
+    return type(cache)(
+        layer_states=list(cache.layer_states), prev_timesteps=cache.prev_timesteps, steps=cache.steps
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, nargs="+", default=[1, 16])
+    parser.add_argument("--t", type=int, nargs="+", default=[10, 100, 1000])
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    max_len = max(args.t) + 1
+    dt = DecisionTransformerModel(
+        DecisionTransformerConfig(
+            state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3, n_head=1,
+            n_positions=3 * max_len, max_ep_len=max(4096, max_len),
+        )
+    ).to(device).eval()  # fmt: skip
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {args.threads} thread(s)"
+    print(f"device: {name}; hidden 128, 3 layers; K = {K}; median of {args.repeats} calls; ms per action")
+    header = f"{'model':<10}{'B':>4}{'t':>6}{'S4DM step':>11}{'DT K=20':>10}{'DT whole':>10}{'K=20/S4':>9}{'whole/S4':>10}"
+    for mode in ("dplr", "diag"):
+        s4 = S4DecisionModel(
+            S4DecisionConfig(state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3, mode=mode,
+                             max_ep_len=max(4096, max_len))
+        ).to(device).eval()  # fmt: skip
+        print(header)
+        with torch.inference_mode():
+            for B in args.batch:
+                for t in args.t:
+                    t_s4 = timed(s4_call(s4, B, t, device), args.repeats, device)
+                    t_k = timed(dt_call(dt, B, min(K, t + 1), device), args.repeats, device)
+                    t_all = timed(dt_call(dt, B, t + 1, device), max(5, args.repeats // 3), device)
+                    print(
+                        f"{'S4DM ' + mode:<10}{B:>4}{t:>6}{1e3 * t_s4:>11.3f}{1e3 * t_k:>10.3f}{1e3 * t_all:>10.3f}"
+                        f"{t_k / t_s4:>9.2f}{t_all / t_s4:>10.2f}"
+                    )
+
+
+if __name__ == "__main__":
+    main()
