@@ -10,35 +10,22 @@ Note: the average return here is over 100-step episodes; seed 001's Table 1 (and
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
+import sys
 
-from hf_s4dm.evaluation_cli import evaluate_checkpoints
-from hf_s4dm.report import write_report
+from hf_s4dm.evaluation_cli import run_protocol
 
 
-def main(argv: list[str] | None = None) -> Path:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", nargs="+", help="run folders of examples/train.py on a Fetch dataset")
-    parser.add_argument("--episodes", type=int, default=100, help="episodes per checkpoint (seed 001: 100)")
-    parser.add_argument("--targets", default="high", help="target returns (high, low or numbers)")
-    parser.add_argument("--seed", type=int, default=10_000, help="episode i uses seed + i")
-    parser.add_argument("--max-episode-steps", type=int, default=100, help="horizon; success at 50 and 100")
-    parser.add_argument("--out", default="results/fetch", help="folder for results.json and report/")
-    args = parser.parse_args(argv)
-    out = Path(args.out)
-    evaluate_checkpoints(
-        args.runs,
-        n_episodes=args.episodes,
-        targets=args.targets,
-        seed=args.seed,
-        max_episode_steps=args.max_episode_steps,
-        out=out / "results.json",
+def main(argv: list[str] | None = None):
+    return run_protocol(
+        argv,
+        description=__doc__.split("\n\n")[0],
+        runs_help="run folders of examples/train.py on a Fetch dataset",
+        episodes=100,
+        targets="high",
+        max_episode_steps=100,
+        out="results/fetch",
     )
-    report = write_report([out / "results.json"], out / "report")
-    print(f"wrote {out / 'results.json'} and {report}")
-    return report
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

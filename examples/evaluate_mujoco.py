@@ -9,37 +9,22 @@ writes results/hopper/results.json (records + aggregates per checkpoint and targ
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
+import sys
 
-from hf_s4dm.evaluation_cli import evaluate_checkpoints
-from hf_s4dm.report import write_report
+from hf_s4dm.evaluation_cli import run_protocol
 
 
-def main(argv: list[str] | None = None) -> Path:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", nargs="+", help="run folders of examples/train.py (one per seed and model)")
-    parser.add_argument(
-        "--episodes", type=int, default=10, help="episodes per checkpoint and target (seed 000)"
+def main(argv: list[str] | None = None):
+    return run_protocol(
+        argv,
+        description=__doc__.split("\n\n")[0],
+        runs_help="run folders of examples/train.py (one per seed and model)",
+        episodes=10,
+        targets="high,low",
+        max_episode_steps=None,
+        out="results/mujoco",
     )
-    parser.add_argument("--targets", default="high,low", help="seed 000: high and low (= half)")
-    parser.add_argument("--seed", type=int, default=10_000, help="episode i uses seed + i")
-    parser.add_argument("--max-episode-steps", type=int, default=None, help="default: 1000 (the env's)")
-    parser.add_argument("--out", default="results/mujoco", help="folder for results.json and report/")
-    args = parser.parse_args(argv)
-    out = Path(args.out)
-    evaluate_checkpoints(
-        args.runs,
-        n_episodes=args.episodes,
-        targets=args.targets,
-        seed=args.seed,
-        max_episode_steps=args.max_episode_steps,
-        out=out / "results.json",
-    )
-    report = write_report([out / "results.json"], out / "report")
-    print(f"wrote {out / 'results.json'} and {report}")
-    return report
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

@@ -198,6 +198,50 @@ def evaluate_checkpoints(
     return doc
 
 
+def run_protocol(
+    argv: Sequence[str] | None,
+    description: str,
+    runs_help: str,
+    episodes: int,
+    targets: str,
+    max_episode_steps: int | None,
+    out: str,
+) -> Path:
+    """A seed protocol as a script: evaluate every checkpoint of the runs, save results.json, write the report.
+
+    The defaults are the protocol (MuJoCo: examples/evaluate_mujoco.py, Fetch: examples/evaluate_fetch.py);
+    every one can be overridden on the command line. Returns the report's path.
+    """
+    from .report import write_report
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("runs", nargs="+", help=runs_help)
+    parser.add_argument(
+        "--episodes", type=int, default=episodes, help=f"episodes per checkpoint and target ({episodes})"
+    )
+    parser.add_argument(
+        "--targets", default=targets, help=f"target returns: high, low or numbers ({targets})"
+    )
+    parser.add_argument("--seed", type=int, default=10_000, help="episode i uses seed + i")
+    parser.add_argument(
+        "--max-episode-steps", type=int, default=max_episode_steps, help="horizon (default: the env's)"
+    )
+    parser.add_argument("--out", default=out, help="folder for results.json and report/")
+    args = parser.parse_args(argv)
+    folder = Path(args.out)
+    evaluate_checkpoints(
+        args.runs,
+        n_episodes=args.episodes,
+        targets=args.targets,
+        seed=args.seed,
+        max_episode_steps=args.max_episode_steps,
+        out=folder / "results.json",
+    )
+    report = write_report([folder / "results.json"], folder / "report")
+    print(f"wrote {folder / 'results.json'} and {report}")
+    return report
+
+
 def _context(value: str) -> str | int:
     if value in ("auto", "recurrent"):
         return value

@@ -213,3 +213,23 @@ def test_bad_inputs_say_what_is_wrong(runs, tmp_path):
         resolve_targets("high,medium", argparse.Namespace(**config), "Hopper-v5")
     with pytest.raises(ValueError, match="--episodes"):
         evaluate_checkpoints([runs["dt-seed0"]], n_episodes=0)
+
+
+def test_mujoco_protocol_script_evaluates_every_checkpoint_and_reports(runs, tmp_path):
+    """examples/evaluate_mujoco.py: both targets, every checkpoint of each run, results.json and the report."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("evaluate_mujoco", ROOT / "examples" / "evaluate_mujoco.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "protocol"
+    report = module.main(
+        [str(runs["s4dm-seed0"]), str(runs["dt-seed0"]), "--episodes", "2", "--max-episode-steps", "20",
+         "--out", str(out)]
+    )  # fmt: skip
+    results = json.loads((out / "results.json").read_text())
+    text = json.dumps(results)
+    for run in ("s4dm-seed0", "dt-seed0"):
+        for step in (5, 10):
+            assert f"{run}/checkpoint-{step}" in text
+    assert report.exists() and "Table 1" in report.read_text()
