@@ -13,6 +13,9 @@ evaluates in the env at target return 1:
     dtlong   the Decision Transformer with the longest window run here, K = min(T, --dt-long-max)
     bc       the behaviour-cloning MLP on the current state
 
+The DTs train at lr 1e-3; dt20-lr1e-2 and dtlong-lr1e-2 are the same models at S4DM's dense-layer lr 1e-2
+(a fairness check, not in the default sweep).
+
 and the same three kinds on GraphShortestPath-v0 (1000 random walks; path length against the random walk
 and the true shortest path). Every run is a subprocess, so its peak resident memory is its own; rows go to
 `<out>/results.jsonl` as they finish (an interrupted sweep resumes where it stopped), and the sweep ends with
@@ -35,7 +38,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ROOT / "examples" / "train.py"
-MODELS = ("s4dm", "dt20", "dtlong", "bc")
+MODELS = ("s4dm", "dt20", "dt20-lr1e-2", "dtlong", "dtlong-lr1e-2", "bc")
+DEFAULT_MODELS = ("s4dm", "dt20", "dtlong", "bc")
 GRAPH = "GraphShortestPath-v0"
 
 # Child process: import examples/train.py and run its main, then add the run's wall time and peak memory.
@@ -72,13 +76,13 @@ def train_steps(T: int, model: str, args: argparse.Namespace) -> int:
         return 30
     if args.max_steps:
         return args.max_steps
-    if model == "dtlong":
+    if model.startswith("dtlong"):
         return DTLONG_STEPS.get(T, 400)
     return S4DM_STEPS.get(T, 1000)
 
 
 def eval_episodes(T: int, model: str, args: argparse.Namespace) -> int:
-    if model == "dtlong" and T >= 1000:
+    if model.startswith("dtlong") and T >= 1000:
         return min(args.eval_episodes, 20)  # T forwards over up to 3000 tokens each
     if T >= 10_000:
         return min(args.eval_episodes, 50)
@@ -104,10 +108,12 @@ def run_argv(env_id: str, T: int, model: str, seed: int, dataset: str, out: Path
             "--dt_min", f"{min(1e-3, 0.1 / T):g}", "--context_length", "0", "--eval_context", "recurrent",
             "--per_device_train_batch_size", "16" if T <= 1000 else "8", "--learning_rate", "1e-2",
         ]  # fmt: skip
-    if model in ("dt20", "dtlong"):
-        K = 20 if model == "dt20" else min(T, args.dt_long_max)
+    if model.startswith(("dt20", "dtlong")):
+        base, _, lr = model.partition("-lr")
+        K = min(T, args.dt_long_max) if base == "dtlong" else 20
+        lr = lr or "1e-3"
         return common + [
-            "--model_type", "dt", "--context_length", str(K), "--eval_context", str(K), "--learning_rate", "1e-3",
+            "--model_type", "dt", "--context_length", str(K), "--eval_context", str(K), "--learning_rate", lr,
             "--per_device_train_batch_size", "64" if K <= 20 else "16" if K <= 100 else "8",
         ]  # fmt: skip
     return common + [
@@ -211,13 +217,13 @@ def sweep(args: argparse.Namespace) -> None:
         n_episodes = dataset_episodes(T, args) if env_id != GRAPH else (1000 if not args.quick else 100)
         dataset = ensure_dataset(env_id, n_episodes)
         for model in args.models:
-            if env_id == GRAPH and model == "dtlong":
+            if env_id == GRAPH and model.startswith("dtlong"):
                 continue  # 20-step episodes: dt20 already sees them whole
-            if model == "dtlong" and T > args.dt_long_max_horizon:
+            if model.startswith("dtlong") and T > args.dt_long_max_horizon:
                 print(f"skip dtlong at T={T}: see --dt-long-max-horizon", flush=True)
                 continue
             seeds = args.seeds
-            if model == "dtlong" and T >= 1000:
+            if model.startswith("dtlong") and T >= 1000:
                 seeds = args.seeds[
                     : args.dt_long_seeds
                 ]  # its training at 3000 tokens is ~20x S4DM's per step
@@ -348,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--horizons", type=int, nargs="+", default=[100, 1000, 10_000])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
+    parser.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), choices=MODELS)
     parser.add_argument("--no-graph", dest="graph", action="store_false", help="skip the graph task")
     parser.add_argument(
         "--long-cue", action="store_true", help="DelayedCreditLongCue-T{T}-v0: the cue shown for T / 10 steps"
