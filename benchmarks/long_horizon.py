@@ -65,9 +65,11 @@ def dataset_episodes(T: int, args: argparse.Namespace) -> int:
     return DATASET_EPISODES.get(T, 1000) if not args.quick else 40
 
 
-# Training steps per horizon (S4DM needs ~600-1000 steps to pick the cue out at T = 1000, see below); the
-# windowed DT at K = T is costlier per step (attention over 3T tokens) and gets fewer.
-S4DM_STEPS = {100: 600, 1000: 1000, 10_000: 1000}
+# Training steps per horizon, the same for S4DM, DT K = 20 and BC. At T = 1000 with a one-step cue S4DM's
+# answer loss sits at the chance floor for ~2500 steps (after 1000 steps: chance), then drops; with the cue shown
+# for T / 10 steps it learns within ~450. The windowed DT at K = T is costlier per step (attention over 3T
+# tokens) and gets fewer.
+S4DM_STEPS = {100: 600, 1000: 3000, 10_000: 1000}
 DTLONG_STEPS = {100: 600, 1000: 400}
 
 
@@ -209,7 +211,7 @@ def sweep(args: argparse.Namespace) -> None:
     if results_path.is_file():
         for line in results_path.read_text().splitlines():
             row = json.loads(line)
-            done.add((row["env_id"], row["model"], row["seed"]))
+            done.add((row["env_id"], row["model"], row["seed"], row["train_steps"]))
     tasks = [(delayed_credit_id(T, long_cue=args.long_cue), T) for T in args.horizons]
     if args.graph:
         tasks.append((GRAPH, 20))
@@ -228,7 +230,7 @@ def sweep(args: argparse.Namespace) -> None:
                     : args.dt_long_seeds
                 ]  # its training at 3000 tokens is ~20x S4DM's per step
             for seed in seeds:
-                if (env_id, model, seed) in done:
+                if (env_id, model, seed, train_steps(T, model, args)) in done:
                     continue
                 run_dir = args.out / "runs" / f"{env_id}-{model}-s{seed}"
                 if _running_elsewhere(run_dir):
@@ -269,7 +271,7 @@ def report(out: Path) -> None:
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines() if line]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        groups.setdefault((r["env_id"], r["horizon"], r["model"]), []).append(r)
+        groups.setdefault((r["env_id"], r["horizon"], r["model"], r["train_steps"]), []).append(r)
 
     def ms(values: list[float], fmt: str = ".2f") -> str:
         v = np.array([x for x in values if x is not None and not math.isnan(x)], dtype=float)
@@ -292,10 +294,10 @@ def report(out: Path) -> None:
     ]
 
     def order(kv):
-        (env_id, T, model), _ = kv
-        return ("LongCue" in env_id, T, MODELS.index(model))
+        (env_id, T, model, steps), _ = kv
+        return ("LongCue" in env_id, T, MODELS.index(model), steps)
 
-    for (env_id, T, model), rs in sorted(groups.items(), key=order):
+    for (env_id, T, model, _), rs in sorted(groups.items(), key=order):
         if env_id == GRAPH:
             continue
         cue = "T / 10 steps" if "LongCue" in env_id else "t = 0"
@@ -316,7 +318,7 @@ def report(out: Path) -> None:
             "| model | seeds | success | path length | shortest path | random walk success | random walk length |",
             "|---|---|---|---|---|---|---|",
         ]
-        for (_, _, model), rs in sorted(graph_rows.items(), key=lambda kv: MODELS.index(kv[0][2])):
+        for (_, _, model, _), rs in sorted(graph_rows.items(), key=lambda kv: MODELS.index(kv[0][2])):
             lines.append(
                 f"| {model} | {len(rs)} | {ms([r['success_rate'] for r in rs])} | "
                 f"{ms([r['path_length'] for r in rs])} | {ms([r['shortest_path'] for r in rs])} | "
@@ -328,8 +330,17 @@ def report(out: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for long_cue, style in ((False, "-"), (True, "--")):
         for i, model in enumerate(MODELS):
-            pts = sorted((T, [r["success_rate"] for r in rs]) for (e, T, m), rs in groups.items()
-                         if m == model and e != GRAPH and ("LongCue" in e) == long_cue)  # fmt: skip
+            # One point per T: the longest training run there (the table keeps every budget).
+            longest = {}
+            for (e, T, m, steps), rs in groups.items():
+                if (
+                    m == model
+                    and e != GRAPH
+                    and ("LongCue" in e) == long_cue
+                    and steps >= longest.get(T, (0,))[0]
+                ):
+                    longest[T] = (steps, rs)
+            pts = sorted((T, [r["success_rate"] for r in rs]) for T, (_, rs) in longest.items())
             if not pts:
                 continue
             xs = [p[0] for p in pts]
