@@ -61,6 +61,10 @@ class ModelArguments:
     dt_min: float | None = field(
         default=None, metadata={"help": "S4DM: smallest initial step size Δ (default 1e-3; ~1/horizon for long ones)"}
     )
+    prenorm: bool = field(default=True, metadata={"help": "S4DM: layer norm before (true) or after each block"})
+    embed_layer_norm: bool = field(
+        default=True, metadata={"help": "S4DM: layer norm on the token embeddings (DT's embed_ln)"}
+    )
     n_head: int = field(default=1, metadata={"help": "DT: attention heads (DT reference: 1)"})
     context_steps: int = field(default=1, metadata={"help": "BC: number of past states the MLP sees"})
     dropout: float | None = field(
@@ -212,6 +216,8 @@ def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep
             init=model_args.init,
             token_layout=model_args.token_layout,
             max_length=max_length,
+            prenorm=model_args.prenorm,
+            embed_layer_norm=model_args.embed_layer_norm,
         )
         if model_args.dropout is not None:
             kwargs["dropout"] = model_args.dropout

@@ -33,6 +33,9 @@ class S4DecisionConfig(PreTrainedConfig):
         seed 000; `"fused"` = one token per step, R̂_t + s_t + a_{t-1}, as in Decision S4.
     dt_min / dt_max (`float`): range of the log-uniform initial step size Δ.
     prenorm (`bool`, defaults to True): layer norm before (True) or after (False) each block.
+    embed_layer_norm (`bool`, defaults to True): layer norm on the token embeddings, as DT's GPT-2 (`embed_ln`).
+        It scales every token to the same size, so a one-step cue is worth one step of a slow channel's sum;
+        without it (and with `prenorm=False`) the first block's SSM sees the raw embeddings.
     bidirectional (`bool`, defaults to False): must stay False, a decision model may not see the future.
     ssm_lr (`float`, defaults to 1e-3): learning-rate cap of the SSM parameters' optimizer group.
     layer_norm_epsilon, initializer_range: as in GPT-2.
@@ -60,6 +63,7 @@ class S4DecisionConfig(PreTrainedConfig):
     dt_min: float = 1e-3
     dt_max: float = 1e-1
     prenorm: bool = True
+    embed_layer_norm: bool = True
     bidirectional: bool = False
     ssm_lr: float = 1e-3
     layer_norm_epsilon: float = 1e-5
@@ -103,6 +107,9 @@ class S4DecisionConfig(PreTrainedConfig):
             raise bad("dropout", "must be in [0, 1)")
         if not 0.0 < self.dt_min < self.dt_max:
             raise bad("dt_min", f"need 0 < dt_min < dt_max (dt_max={self.dt_max})")
+        for field in ("prenorm", "embed_layer_norm", "action_tanh"):
+            if not isinstance(getattr(self, field), bool):
+                raise bad(field, "must be True or False")
         if self.bidirectional:
             raise bad(
                 "bidirectional", "S4DecisionModel needs a causal kernel; a bidirectional one leaks the future"

@@ -86,7 +86,8 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         self.embed_return = nn.Linear(1, H)
         self.embed_state = nn.Linear(config.state_dim, H)
         self.embed_action = nn.Linear(config.act_dim, H)
-        self.embed_ln = nn.LayerNorm(H, eps=config.layer_norm_epsilon)
+        # DT's embedding layer norm; config.embed_layer_norm=False leaves the embeddings' sizes to the SSM
+        self.embed_ln = nn.LayerNorm(H, eps=config.layer_norm_epsilon) if config.embed_layer_norm else nn.Identity()
         self.embed_dropout = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(
             S4Block(
@@ -286,7 +287,8 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
 
         # the step's tokens go through each block as one run: position-wise work once, the recurrence per token
         ln = self.embed_ln
-        x = F.layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)  # (B, c, H), c = 1..3
+        if isinstance(ln, nn.LayerNorm):
+            x = F.layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)  # (B, c, H), c = 1..3
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             # the last block reads out only the last token: s_t (interleaved) or the fused step token

@@ -255,3 +255,27 @@ def test_long_horizon_sweep_records_what_its_runs_measured(tmp_path, monkeypatch
     assert (tmp_path / "out" / "long_horizon.png").stat().st_size > 1000
     again = subprocess.run(cmd, check=True, capture_output=True, text=True)
     assert len((tmp_path / "out" / "results.jsonl").read_text().splitlines()) == 1, again.stdout
+
+
+def test_plateau_probe_trains_each_cell_and_tabulates(tmp_path, monkeypatch, capsys):
+    """benchmarks/long_horizon_probe.py on a real 40-episode T = 100 dataset: both loss kinds and both
+    normalisations train, accuracies are fractions of the 64 fresh episodes, and the table has a row per cell."""
+    import sys
+    from pathlib import Path
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import long_horizon_probe
+    finally:
+        sys.path.pop(0)
+    argv = ["--horizon", "100", "--steps", "20", "--eval-every", "10", "--episodes", "40", "--seed", "0"]
+    results = long_horizon_probe.main(argv + ["--cells", "ln-all", "noln-answer"])
+    assert [r["cell"] for r in results] == ["ln-all", "noln-answer"]
+    for r in results:
+        assert [s for s, _ in r["curve"]] == [10, 20]
+        assert all(0.0 <= acc <= 1.0 and (acc * 64).is_integer() for _, acc in r["curve"])
+    table = capsys.readouterr().out
+    assert "| ln-all |" in table and "| noln-answer |" in table
+    with pytest.raises(SystemExit):
+        long_horizon_probe.parse_args(["--steps", "0"])

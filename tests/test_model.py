@@ -69,6 +69,25 @@ def test_forward_equals_recurrence(mode, init, layout, steps):
 
 
 @pytest.mark.parametrize("layout", ["interleaved", "fused"])
+def test_without_embedding_layer_norm_forward_equals_recurrence_and_roundtrips(tmp_path, layout):
+    """embed_layer_norm=False with post-norm blocks: conv vs recurrence over 600 steps, and the flag survives
+    save/load (the loaded model gives the same actions, and differs from one with the layer norm)."""
+    model = small_model("diag", "inv", layout, max_length=600, embed_layer_norm=False, prenorm=False)
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in (model.embed_ln, model.final_ln))
+    batch = random_batch(model, B=2, L=600)
+    with torch.no_grad():
+        conv = model(**batch).action_preds
+    assert (conv - run_steps(model, batch)).abs().max().item() <= 1e-4
+    model.save_pretrained(tmp_path)
+    loaded = AutoModel.from_pretrained(tmp_path).eval()
+    assert loaded.config.embed_layer_norm is False
+    with torch.no_grad():
+        assert torch.equal(loaded(**batch).action_preds, conv)
+        with_ln = small_model("diag", "inv", layout, max_length=600, prenorm=False)
+        assert (with_ln(**batch).action_preds - conv).abs().max().item() > 1e-3
+
+
+@pytest.mark.parametrize("layout", ["interleaved", "fused"])
 def test_step_reproduces_forward_on_a_real_episode(layout):
     """200 real HalfCheetah-v5 steps chosen by `step`; one forward over the recorded episode gives the same actions."""
     env = gym.make("HalfCheetah-v5")
@@ -204,6 +223,7 @@ def test_bad_inputs_say_what_is_wrong():
         ({"bidirectional": True}, "bidirectional"),
         ({"dropout": 1.5}, "dropout"),
         ({"state_dim": 3, "state_mean": [0.0, 1.0]}, "state_mean"),
+        ({"embed_layer_norm": "no"}, "embed_layer_norm"),
     ],
 )
 def test_bad_config_raises_naming_the_field(kwargs, field):
