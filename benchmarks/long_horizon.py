@@ -9,6 +9,8 @@ which answers right about half the time), then trains with `examples/train.py` (
 evaluates in the env at target return 1:
 
     s4dm     S4DM (S4D, fused tokens), trained on whole episodes by FFT convolution, acting with `step` (recurrent)
+    s4dm-n256-noln   the same with state size 256 and without layer norms on the embeddings and before the
+             blocks (`embed_layer_norm=False, prenorm=False`; see benchmarks/long_horizon_probe.py)
     dt20     transformers.DecisionTransformerModel with K = 20, acting over a 20-step window
     dtlong   the Decision Transformer with the longest window run here, K = min(T, --dt-long-max)
     bc       the behaviour-cloning MLP on the current state
@@ -38,8 +40,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ROOT / "examples" / "train.py"
-MODELS = ("s4dm", "dt20", "dt20-lr1e-2", "dtlong", "dtlong-lr1e-2", "bc")
-DEFAULT_MODELS = ("s4dm", "dt20", "dtlong", "bc")
+MODELS = ("s4dm", "s4dm-n256-noln", "dt20", "dt20-lr1e-2", "dtlong", "dtlong-lr1e-2", "bc")
+DEFAULT_MODELS = ("s4dm", "s4dm-n256-noln", "dt20", "dtlong", "bc")
 GRAPH = "GraphShortestPath-v0"
 
 # Child process: import examples/train.py and run its main, then add the run's wall time and peak memory.
@@ -101,15 +103,17 @@ def run_argv(env_id: str, T: int, model: str, seed: int, dataset: str, out: Path
         "--max_steps", str(train_steps(T, model, args)), "--lr_scheduler_type", "constant_with_warmup",
         "--warmup_steps", "0.05", "--validation_episodes", "0", "--disable_tqdm", "true",
     ]  # fmt: skip
-    if model == "s4dm":
+    if model.startswith("s4dm"):
+        raw = model == "s4dm-n256-noln"
         # Whole episodes by FFT convolution; Δ down to 0.1 / T so the slowest channels span the episode.
         # lr 1e-2 for the dense layers (the SSM group stays at 1e-3): at 3e-3 the answer step had not moved
         # off chance after 600 steps at T = 1000.
         return common + [
-            "--model_type", "s4dm", "--mode", "diag", "--init", "inv", "--d_state", "64", "--token_layout", "fused",
+            "--model_type", "s4dm", "--mode", "diag", "--init", "inv", "--d_state", "256" if raw else "64",
+            "--token_layout", "fused",
             "--dt_min", f"{min(1e-3, 0.1 / T):g}", "--context_length", "0", "--eval_context", "recurrent",
             "--per_device_train_batch_size", "16" if T <= 1000 else "8", "--learning_rate", "1e-2",
-        ]  # fmt: skip
+        ] + (["--embed_layer_norm", "false", "--prenorm", "false"] if raw else [])  # fmt: skip
     if model.startswith(("dt20", "dtlong")):
         base, _, lr = model.partition("-lr")
         K = min(T, args.dt_long_max) if base == "dtlong" else 20

@@ -48,6 +48,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--cells", nargs="+", default=list(CELLS), choices=CELLS, help="which cells to run")
     p.add_argument("--steps", type=int, default=400, help="optimizer steps per cell (default 400)")
     p.add_argument("--batch-size", type=int, default=16, help="episodes per step (default 16, as long_horizon)")
+    p.add_argument("--d-state", type=int, default=64, help="SSM state size N (default 64, as long_horizon)")
     p.add_argument("--lr", type=float, default=1e-2, help="dense-layer learning rate (default 1e-2)")
     p.add_argument("--seed", type=int, default=2, help="model and sampling seed (default 2)")
     p.add_argument("--eval-every", type=int, default=50, help="steps between accuracy checks (default 50)")
@@ -90,7 +91,7 @@ def run_cell(cell: str, collator, fresh, cues, args, T: int) -> dict:
     norm, loss_kind = cell.split("-")
     torch.manual_seed(args.seed)
     config = S4DecisionConfig(
-        state_dim=collator.state_dim, act_dim=collator.act_dim, hidden_size=64, n_layer=2, d_state=64,
+        state_dim=collator.state_dim, act_dim=collator.act_dim, hidden_size=64, n_layer=2, d_state=args.d_state,
         mode="diag", init="inv", token_layout="fused", dropout=0.0, dt_min=min(1e-3, 0.1 / T),
         max_ep_len=T, max_length=T, return_scale=1.0,
         embed_layer_norm=norm == "ln", prenorm=norm == "ln",
@@ -139,8 +140,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"{env_id}: cell {cell}", flush=True)
         results.append(run_cell(cell, collator, fresh, cues, args, T))
     steps = [s for s, _ in results[0]["curve"]]
-    print(f"\n{env_id}, seed {args.seed}, batch {args.batch_size}, lr {args.lr:g}: answer accuracy on 64 fresh")
-    print("episodes at return-to-go 1 (chance 0.25)\n")
+    print(f"\n{env_id}, seed {args.seed}, d_state {args.d_state}, batch {args.batch_size}, lr {args.lr:g}: answer")
+    print("accuracy on 64 fresh episodes at return-to-go 1 (chance 0.25)\n")
     print("| cell | " + " | ".join(str(s) for s in steps) + " | first step >= 0.9 | time (s) |")
     print("|---|" + "---|" * len(steps) + "---|---|")
     for r in results:
