@@ -279,3 +279,30 @@ def test_plateau_probe_trains_each_cell_and_tabulates(tmp_path, monkeypatch, cap
     assert "| ln-all |" in table and "| noln-answer |" in table
     with pytest.raises(SystemExit):
         long_horizon_probe.parse_args(["--steps", "0"])
+
+
+def test_long_horizon_s4dm_variants_reach_the_model_config(tmp_path):
+    """The sweep's S4DM arguments, parsed by examples/train.py: the default keeps the layer norms and 64 states,
+    s4dm-n256-noln turns both layer norms off and uses 256 states; both build a model with those settings."""
+    import argparse
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path[:0] = [str(root / "benchmarks"), str(root / "examples")]
+    try:
+        import long_horizon
+        import train
+    finally:
+        del sys.path[:2]
+    args = argparse.Namespace(quick=True, max_steps=None, eval_episodes=5, dt_long_max=1000, target=lambda e: 1.0)
+    built = {}
+    for model in ("s4dm", "s4dm-n256-noln"):
+        argv = long_horizon.run_argv("DelayedCredit-T100-v0", 100, model, 0, "unused", tmp_path / model, args)
+        model_args = train.parse_args(argv)[0]
+        built[model] = train.build_model(model_args, state_dim=9, act_dim=4, max_ep_len=100, max_length=100)
+    plain, raw = built["s4dm"].config, built["s4dm-n256-noln"].config
+    assert (plain.d_state, plain.embed_layer_norm, plain.prenorm) == (64, True, True)
+    assert (raw.d_state, raw.embed_layer_norm, raw.prenorm) == (256, False, False)
+    assert isinstance(built["s4dm"].embed_ln, torch.nn.LayerNorm)
+    assert not isinstance(built["s4dm-n256-noln"].embed_ln, torch.nn.LayerNorm)
