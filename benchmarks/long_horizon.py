@@ -331,7 +331,7 @@ def report(out: Path) -> None:
     (out / "README.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(8.5, 4))
     for long_cue, style in ((False, "-"), (True, "--")):
         for i, model in enumerate(MODELS):
             # One point per T: the longest training run there (the table keeps every budget).
@@ -351,7 +351,11 @@ def report(out: Path) -> None:
             means = [float(np.mean(p[1])) for p in pts]
             stds = [float(np.std(p[1])) for p in pts]
             label = f"{model} (cue {'T/10 steps' if long_cue else 't = 0'})"
-            ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, ls=style, color=f"C{i}", label=label)
+            marker = "s" if long_cue else "o"  # two runs at the same point stay visible: square behind circle
+            ax.errorbar(
+                xs, means, yerr=stds, marker=marker, ms=9 if long_cue else 5, capsize=3, ls=style, color=f"C{i}",
+                label=label, zorder=2 if long_cue else 3,
+            )
     ax.axhline(0.25, color="grey", ls="--", lw=1, label="chance")
     ax.axhline(0.5, color="grey", ls=":", lw=1, label="behaviour policy")
     ax.set_xscale("log")
@@ -359,7 +363,7 @@ def report(out: Path) -> None:
     ax.set_xlabel("horizon T (steps)")
     ax.set_ylabel("success rate (target return 1)")
     ax.set_title("Delayed credit: carrying a cue across T steps")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     fig.savefig(out / "long_horizon.png", dpi=120)
     plt.close(fig)
