@@ -71,6 +71,8 @@ def dataset_episodes(T: int, args: argparse.Namespace) -> int:
 # answer loss sits at the chance floor for ~2500 steps (after 1000 steps: chance), then drops; with the cue shown
 # for T / 10 steps it learns within ~450. The windowed DT at K = T is costlier per step (attention over 3T
 # tokens) and gets fewer.
+# At T = 10000 s4dm-n256-noln was still at chance after 3000 steps with a one-step cue (seeds 0, 1; ~6700 s each
+# here), so the default there stays at 1000; pass --max-steps for longer runs.
 S4DM_STEPS = {100: 600, 1000: 3000, 10_000: 1000}
 DTLONG_STEPS = {100: 600, 1000: 400}
 
