@@ -18,7 +18,7 @@ import logging
 import math
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 import transformers
@@ -37,7 +37,7 @@ from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfi
 from hf_s4dm.data import DecisionTrajectoryCollator, get_metadata, load_episodes, summarize
 from hf_s4dm.envs.specs import get_spec
 from hf_s4dm.hub import push_checkpoint, write_model_card
-from hf_s4dm.training import DecisionTrainer, JsonLogCallback
+from hf_s4dm.training import DecisionTrainer, JsonLogCallback, load_warm_start_config, warm_start_model
 
 logger = logging.getLogger("hf_s4dm.train")
 
@@ -73,6 +73,21 @@ class ModelArguments:
     seed_preset: bool = field(
         default=False, metadata={"help": "S4DM: seed 000's best grid point (N=256, 16 layers)"}
     )
+    init_from: str | None = field(
+        default=None,
+        metadata={
+            "help": "start from this checkpoint's architecture, weights and state normalisation (a finished "
+            "run's output_dir), e.g. one trained on shorter episodes; embeddings grow to the new horizon"
+        },
+    )
+
+
+# ModelArguments fields that are config attributes of the same name: with --init_from they come from the
+# checkpoint, and a command-line value that differs from it is an error.
+ARCHITECTURE_FIELDS = (
+    "hidden_size", "n_layer", "d_state", "mode", "init", "token_layout", "dt_min", "prenorm", "embed_layer_norm",
+    "n_head", "context_steps",
+)  # fmt: skip
 
 
 @dataclass
@@ -180,6 +195,8 @@ def check_arguments(model_args: ModelArguments, data_args: DataArguments, eval_a
         raise ValueError(
             f"--eval_context must be auto, recurrent or an integer K, got {eval_args.eval_context!r}"
         )
+    if model_args.init_from is not None and model_args.seed_preset:
+        raise ValueError("--init_from takes the architecture from the checkpoint; drop --seed_preset")
     if eval_args.eval_context == "recurrent" and model_args.model_type == "dt":
         raise ValueError(
             "--eval_context recurrent: the Decision Transformer has no recurrent mode; use K (e.g. 20)"
@@ -276,6 +293,9 @@ def main(argv: list[str] | None = None) -> dict:
     )
     transformers.utils.logging.set_verbosity_warning()
     check_arguments(model_args, data_args, eval_args)
+    init_config = (
+        load_warm_start_config(model_args.init_from, model_args.model_type) if model_args.init_from else None
+    )
     set_seed(training_args.seed)
 
     # ---------------------------------------------------------------- data
@@ -305,6 +325,12 @@ def main(argv: list[str] | None = None) -> dict:
             f"{dataset_id}: episodes have state_dim={state_dim}, act_dim={act_dim} but {spec.env_id} has "
             f"state_dim={spec.state_dim}, act_dim={spec.act_dim}; pass the matching --env_id"
         )
+    if init_config is not None and (init_config.state_dim, init_config.act_dim) != (state_dim, act_dim):
+        raise ValueError(
+            f"--init_from {model_args.init_from}: the checkpoint has state_dim={init_config.state_dim}, "
+            f"act_dim={init_config.act_dim} but {dataset_id} has state_dim={state_dim}, act_dim={act_dim}; "
+            "warm-start from a checkpoint trained on the same environment family"
+        )
 
     n_val = int(round(len(episodes) * data_args.validation_episodes)) if len(episodes) > 1 else 0
     n_val = min(
@@ -326,7 +352,15 @@ def main(argv: list[str] | None = None) -> dict:
         return_scale=data_args.return_scale or spec.return_scale,
         env_id=spec.env_id,
     )
-    collator = DecisionTrajectoryCollator(train_episodes, context_length=K, **collator_kwargs)
+    normalisation = {}
+    if init_config is not None:
+        # the checkpoint's state normalisation and return scale: its weights were learned on those inputs
+        if getattr(init_config, "state_mean", None) is not None and getattr(init_config, "state_std", None):
+            normalisation = {"state_mean": init_config.state_mean, "state_std": init_config.state_std}
+        collator_kwargs["return_scale"] = (
+            data_args.return_scale or getattr(init_config, "return_scale", None) or spec.return_scale
+        )
+    collator = DecisionTrajectoryCollator(train_episodes, context_length=K, **collator_kwargs, **normalisation)
     world = max(training_args.world_size, 1)
     global_batch = (
         training_args.per_device_train_batch_size * training_args.gradient_accumulation_steps * world
@@ -355,7 +389,20 @@ def main(argv: list[str] | None = None) -> dict:
 
     # ---------------------------------------------------------------- model
     max_length = K or longest
-    model = build_model(model_args, state_dim, act_dim, max_ep_len, max_length)
+    if model_args.init_from:
+        defaults = {f.name: f.default for f in fields(ModelArguments)}
+        asked = {n: getattr(model_args, n) for n in ARCHITECTURE_FIELDS if getattr(model_args, n) != defaults[n]}
+        model = warm_start_model(
+            model_args.init_from,
+            model_args.model_type,
+            max_ep_len=max_ep_len,
+            max_length=max_length,
+            dropout=model_args.dropout,
+            architecture=asked,
+        )
+        logger.info("initialised from %s (architecture, weights, state normalisation)", model_args.init_from)
+    else:
+        model = build_model(model_args, state_dim, act_dim, max_ep_len, max_length)
     collator.write_to_config(model.config)
     targets = (
         [float(x) for x in eval_args.eval_target_returns.split(",")]

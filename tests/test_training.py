@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 from transformers import AutoModel, DecisionTransformerModel
 
 import hf_s4dm
-from hf_s4dm.data import collect
+from hf_s4dm.data import DecisionTrajectoryCollator, collect, from_minari
 from hf_s4dm.evaluation import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,3 +166,94 @@ def test_bad_hub_id_stops_before_training(minari_dir, tmp_path):
     with pytest.raises(ValueError):
         main(base_args(out, "bc", 5) + ["--push_to_hub", "true", "--hub_model_id", "not a repo id!"])
     assert not (out / "log.jsonl").exists()
+
+
+# ---------------------------------------------------------------- warm start (--init_from)
+
+
+def delayed_credit_args(out: Path, dataset: str, steps: int, lr: str = "1e-3") -> list[str]:
+    return [
+        "--dataset", dataset, "--model_type", "s4dm", "--output_dir", str(out), "--max_steps", str(steps),
+        "--per_device_train_batch_size", "4", "--learning_rate", lr, "--warmup_steps", "0", "--logging_steps", "1",
+        "--hidden_size", "16", "--n_layer", "1", "--d_state", "8", "--mode", "diag", "--init", "inv",
+        "--token_layout", "fused", "--context_length", "0", "--validation_episodes", "0", "--eval_episodes", "0",
+        "--eval_strategy", "no", "--save_strategy", "no", "--disable_tqdm", "true", "--seed", "1",
+        "--weight_decay", "0",
+    ]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def short_run(minari_dir, tmp_path_factory):
+    """An S4DM checkpoint trained on 100-step delayed-credit episodes, and a 1000-step dataset to go on with."""
+    from hf_s4dm.envs.delayed_credit import delayed_credit_id
+
+    for T, n in ((100, 8), (1000, 4)):
+        env_id = delayed_credit_id(T)
+        collect(env_id, "behavior", n_episodes=n, dataset_id=f"test/dc{T}/behavior-v0", seed=0, progress=False)
+    out = tmp_path_factory.mktemp("warm") / "t100"
+    main(delayed_credit_args(out, "test/dc100/behavior-v0", 6))
+    return out
+
+
+def test_init_from_grows_the_horizon_and_keeps_weights_and_normalisation(short_run, tmp_path):
+    """T = 100 -> T = 1000, one step at lr 1e-12: every weight is the checkpoint's (to 1e-9), the timestep
+    embedding grows by mean rows,
+    and the inputs stay normalised with the checkpoint's statistics (not the new dataset's)."""
+    out = tmp_path / "t1000"
+    main(delayed_credit_args(out, "test/dc1000/behavior-v0", 1, lr="1e-12") + ["--init_from", str(short_run)])
+    src, dst = load_file(short_run / "model.safetensors"), load_file(out / "model.safetensors")
+    assert src.keys() == dst.keys()
+    for k in src:
+        if k == "embed_timestep.weight":
+            assert src[k].shape == (100, 16) and dst[k].shape == (1000, 16)
+            assert torch.allclose(dst[k][:100], src[k], rtol=0, atol=1e-9)
+            assert torch.allclose(dst[k][100:], src[k].mean(0).expand(900, -1), rtol=0, atol=1e-9)
+        else:
+            assert torch.allclose(src[k], dst[k], rtol=0, atol=1e-9), k
+    a, b = (json.loads((p / "config.json").read_text()) for p in (short_run, out))
+    assert b["env_id"] == "DelayedCredit-T1000-v0" and b["max_ep_len"] == 1000 and b["max_length"] == 1000
+    assert b["state_mean"] == a["state_mean"] and b["state_std"] == a["state_std"]
+    fresh = DecisionTrajectoryCollator(from_minari("test/dc1000/behavior-v0"), context_length=None)
+    assert not np.allclose(fresh.state_std, a["state_std"])  # the new data's own statistics would differ
+    # the warm-started checkpoint acts over a whole 1000-step episode
+    model = AutoModel.from_pretrained(out).eval()
+    rec = evaluate(model, n_episodes=1, seed=0, context="recurrent", progress=False).episodes[0]
+    assert rec.length == 1000 and rec.fault is None
+
+
+def test_init_from_goes_on_learning(short_run, tmp_path):
+    out = tmp_path / "t1000-trained"
+    main(delayed_credit_args(out, "test/dc1000/behavior-v0", 2) + ["--init_from", str(short_run)])
+    src, dst = load_file(short_run / "model.safetensors"), load_file(out / "model.safetensors")
+    assert not torch.equal(src["embed_state.weight"], dst["embed_state.weight"])
+
+
+def test_init_from_bad_checkpoints_stop_before_training(short_run, tmp_path):
+    import shutil
+
+    def run(init_from, *extra, dataset="test/dc1000/behavior-v0"):
+        out = tmp_path / "bad-warm"
+        try:
+            main(delayed_credit_args(out, dataset, 1) + ["--init_from", str(init_from), *extra])
+        finally:
+            assert not (out / "model.safetensors").exists() and not (out / "log.jsonl").exists()
+
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        run(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="pass --model_type s4dm"):
+        run(short_run, "--model_type", "bc", "--context_length", "10")
+    with pytest.raises(ValueError, match="hidden_size=16"):
+        run(short_run, "--hidden_size", "32")
+    with pytest.raises(ValueError, match="state_dim=9"):
+        run(short_run, "--context_length", "10", dataset=DATASET)  # Hopper: 11-dimensional states
+    no_weights = tmp_path / "no-weights"
+    shutil.copytree(short_run, no_weights)
+    (no_weights / "model.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="no model.safetensors"):
+        run(no_weights)
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(short_run, corrupt)
+    data = (corrupt / "model.safetensors").read_bytes()
+    (corrupt / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="model.safetensors could not be read"):
+        run(corrupt)
