@@ -11,6 +11,10 @@ evaluates in the env at target return 1:
     s4dm     S4DM (S4D, fused tokens), trained on whole episodes by FFT convolution, acting with `step` (recurrent)
     s4dm-n256-noln   the same with state size 256 and without layer norms on the embeddings and before the
              blocks (`embed_layer_norm=False, prenorm=False`; see benchmarks/long_horizon_probe.py)
+    s4dm-n256-noln-warm   a length curriculum: s4dm-n256-noln trained at T / 10 (its run of the same seed,
+             reused when its checkpoint is in runs/), then trained on at T from that checkpoint
+             (`examples/train.py --init_from`; the timestep embedding grows, the T / 10 run's state
+             normalisation is kept); its training time is both stages'
     dt20     transformers.DecisionTransformerModel with K = 20, acting over a 20-step window
     dtlong   the Decision Transformer with the longest window run here, K = min(T, --dt-long-max)
     bc       the behaviour-cloning MLP on the current state
@@ -40,8 +44,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ROOT / "examples" / "train.py"
-MODELS = ("s4dm", "s4dm-n256-noln", "dt20", "dt20-lr1e-2", "dtlong", "dtlong-lr1e-2", "bc")
-DEFAULT_MODELS = ("s4dm", "s4dm-n256-noln", "dt20", "dtlong", "bc")
+MODELS = ("s4dm", "s4dm-n256-noln", "s4dm-n256-noln-warm", "dt20", "dt20-lr1e-2", "dtlong", "dtlong-lr1e-2", "bc")
+DEFAULT_MODELS = ("s4dm", "s4dm-n256-noln", "s4dm-n256-noln-warm", "dt20", "dtlong", "bc")
 GRAPH = "GraphShortestPath-v0"
 
 # Child process: import examples/train.py and run its main, then add the run's wall time and peak memory.
@@ -75,6 +79,13 @@ def dataset_episodes(T: int, args: argparse.Namespace) -> int:
 # here), so the default there stays at 1000; pass --max-steps for longer runs.
 S4DM_STEPS = {100: 600, 1000: 3000, 10_000: 1000}
 DTLONG_STEPS = {100: 600, 1000: 400}
+# s4dm-n256-noln-warm: steps at T after the T / 10 stage (which takes S4DM_STEPS[T / 10]).
+WARM_STEPS = {1000: 300, 10_000: 300}
+
+
+def warm_source(T: int) -> int | None:
+    """The horizon the curriculum's first stage trains at, or None where there is no shorter one."""
+    return T // 10 if T // 10 in S4DM_STEPS else None
 
 
 def train_steps(T: int, model: str, args: argparse.Namespace) -> int:
@@ -84,6 +95,8 @@ def train_steps(T: int, model: str, args: argparse.Namespace) -> int:
         return args.max_steps
     if model.startswith("dtlong"):
         return DTLONG_STEPS.get(T, 400)
+    if model == "s4dm-n256-noln-warm":
+        return WARM_STEPS.get(T, 300)
     return S4DM_STEPS.get(T, 1000)
 
 
@@ -106,7 +119,7 @@ def run_argv(env_id: str, T: int, model: str, seed: int, dataset: str, out: Path
         "--warmup_steps", "0.05", "--validation_episodes", "0", "--disable_tqdm", "true",
     ]  # fmt: skip
     if model.startswith("s4dm"):
-        raw = model == "s4dm-n256-noln"
+        raw = model.startswith("s4dm-n256-noln")
         # Whole episodes by FFT convolution; Δ down to 0.1 / T so the slowest channels span the episode.
         # lr 1e-2 for the dense layers (the SSM group stays at 1e-3): at 3e-3 the answer step had not moved
         # off chance after 600 steps at T = 1000.
@@ -208,6 +221,55 @@ def graph_metrics(run_dir: Path) -> dict:
     }
 
 
+def result_row(env_id: str, T: int, model: str, seed: int, dataset: str, argv: list[str], run_dir: Path,
+               cost: dict, wall_s: float) -> dict:
+    m = json.loads((run_dir / "final_results.json").read_text())  # the Trainer's final metrics
+    return {
+        "env_id": env_id, "horizon": T, "model": model, "seed": seed, "dataset": dataset,
+        "context": argv[argv.index("--eval_context") + 1],
+        "success_rate": m.get("eval_success_rate"), "return_mean": m.get("eval_return_mean"),
+        "eval_episodes": m.get("eval_episodes"), "train_steps": int(argv[argv.index("--max_steps") + 1]),
+        "train_runtime_s": m.get("train_runtime"),
+        "train_samples_per_second": m.get("train_samples_per_second"),
+        "peak_rss_mb": cost["peak_rss_mb"], "wall_s": wall_s,
+    }  # fmt: skip
+
+
+def warm_stage(T: int, seed: int, args: argparse.Namespace, results_path: Path, done: set) -> dict:
+    """The curriculum's first stage for s4dm-n256-noln-warm at T: the s4dm-n256-noln run at T / 10 of this
+    seed, reused when runs/ holds its finished checkpoint at the default step count, trained (and recorded in
+    results.jsonl, as that model's own row) otherwise. Returns its run folder, steps and training time."""
+    from hf_s4dm.envs.delayed_credit import delayed_credit_id
+
+    source = warm_source(T)
+    if source is None:
+        raise ValueError(f"s4dm-n256-noln-warm needs a shorter horizon to start from; T={T} has none")
+    env_id = delayed_credit_id(source, long_cue=args.long_cue)
+    steps = 30 if args.quick else S4DM_STEPS[source]
+    run_dir = args.out / "runs" / f"{env_id}-s4dm-n256-noln-s{seed}"
+    state = run_dir / "trainer_state.json"
+    finished = (
+        (run_dir / "model.safetensors").is_file()
+        and state.is_file()
+        and json.loads(state.read_text()).get("global_step") == steps
+    )
+    if not finished:
+        dataset = ensure_dataset(env_id, dataset_episodes(source, args))
+        stage_args = argparse.Namespace(**{**vars(args), "max_steps": steps})
+        argv = run_argv(env_id, source, "s4dm-n256-noln", seed, dataset, run_dir, stage_args)
+        print(f"warm start for T={T}: training {run_dir.name} first", flush=True)
+        t0 = time.perf_counter()
+        cost = run_one(argv, run_dir)
+        if (env_id, "s4dm-n256-noln", seed, steps) not in done:
+            row = result_row(env_id, source, "s4dm-n256-noln", seed, dataset, argv, run_dir, cost,
+                             time.perf_counter() - t0)  # fmt: skip
+            with open(results_path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            done.add((env_id, "s4dm-n256-noln", seed, steps))
+    m = json.loads((run_dir / "final_results.json").read_text())
+    return {"run_dir": run_dir, "train_steps": steps, "train_runtime_s": m.get("train_runtime")}
+
+
 def sweep(args: argparse.Namespace) -> None:
     import hf_s4dm  # noqa: F401  (registers the environments)
     from hf_s4dm.envs.delayed_credit import delayed_credit_id
@@ -227,6 +289,8 @@ def sweep(args: argparse.Namespace) -> None:
         for model in args.models:
             if env_id == GRAPH and model.startswith("dtlong"):
                 continue  # 20-step episodes: dt20 already sees them whole
+            if model == "s4dm-n256-noln-warm" and (env_id == GRAPH or warm_source(T) is None):
+                continue  # no shorter horizon to start from
             if model.startswith("dtlong") and T > args.dt_long_max_horizon:
                 print(f"skip dtlong at T={T}: see --dt-long-max-horizon", flush=True)
                 continue
@@ -243,18 +307,18 @@ def sweep(args: argparse.Namespace) -> None:
                     print(f"skip {run_dir.name}: another sweep is running it", flush=True)
                     continue
                 argv = run_argv(env_id, T, model, seed, dataset, run_dir, args)
+                warm = None
+                if model == "s4dm-n256-noln-warm":
+                    warm = warm_stage(T, seed, args, results_path, done)
+                    argv += ["--init_from", str(warm["run_dir"])]
                 t0 = time.perf_counter()
                 cost = run_one(argv, run_dir)
-                m = json.loads((run_dir / "final_results.json").read_text())  # the Trainer's final metrics
-                row = {
-                    "env_id": env_id, "horizon": T, "model": model, "seed": seed, "dataset": dataset,
-                    "context": argv[argv.index("--eval_context") + 1],
-                    "success_rate": m.get("eval_success_rate"), "return_mean": m.get("eval_return_mean"),
-                    "eval_episodes": m.get("eval_episodes"), "train_steps": int(argv[argv.index("--max_steps") + 1]),
-                    "train_runtime_s": m.get("train_runtime"),
-                    "train_samples_per_second": m.get("train_samples_per_second"),
-                    "peak_rss_mb": cost["peak_rss_mb"], "wall_s": time.perf_counter() - t0,
-                }  # fmt: skip
+                row = result_row(env_id, T, model, seed, dataset, argv, run_dir, cost, time.perf_counter() - t0)
+                if warm is not None:
+                    row.update(
+                        warm_from=warm["run_dir"].name, warm_train_steps=warm["train_steps"],
+                        warm_runtime_s=warm["train_runtime_s"],
+                    )  # fmt: skip
                 if env_id == GRAPH:
                     row.update(graph_metrics(run_dir))
                 with open(results_path, "a") as f:
@@ -307,10 +371,13 @@ def report(out: Path) -> None:
         if env_id == GRAPH:
             continue
         cue = "T / 10 steps" if "LongCue" in env_id else "t = 0"
+        steps = str(rs[0]["train_steps"])
+        if "warm_train_steps" in rs[0]:  # the curriculum: both stages' steps and time
+            steps = f"{rs[0]['warm_train_steps']} at T = {T // 10}, then {steps}"
+        times = [r["train_runtime_s"] + r.get("warm_runtime_s", 0.0) for r in rs]
         lines.append(
             f"| {cue} | {T} | {model} | {rs[0]['context']} | {len(rs)} | {ms([r['success_rate'] for r in rs])} | "
-            f"{rs[0]['train_steps']} | {ms([r['train_runtime_s'] for r in rs], '.0f')} | "
-            f"{ms([r['peak_rss_mb'] for r in rs], '.0f')} |"
+            f"{steps} | {ms(times, '.0f')} | {ms([r['peak_rss_mb'] for r in rs], '.0f')} |"
         )
     graph_rows = {k: v for k, v in groups.items() if k[0] == GRAPH}
     if graph_rows:

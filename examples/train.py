@@ -83,10 +83,11 @@ class ModelArguments:
 
 
 # ModelArguments fields that are config attributes of the same name: with --init_from they come from the
-# checkpoint, and a command-line value that differs from it is an error.
+# checkpoint, and a command-line value that differs from it is an error. The initialisation settings (--init,
+# --dt_min) do not count: the checkpoint's weights replace what they would initialise.
 ARCHITECTURE_FIELDS = (
-    "hidden_size", "n_layer", "d_state", "mode", "init", "token_layout", "dt_min", "prenorm", "embed_layer_norm",
-    "n_head", "context_steps",
+    "hidden_size", "n_layer", "d_state", "mode", "token_layout", "prenorm", "embed_layer_norm", "n_head",
+    "context_steps",
 )  # fmt: skip
 
 

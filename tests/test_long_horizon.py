@@ -306,3 +306,39 @@ def test_long_horizon_s4dm_variants_reach_the_model_config(tmp_path):
     assert (raw.d_state, raw.embed_layer_norm, raw.prenorm) == (256, False, False)
     assert isinstance(built["s4dm"].embed_ln, torch.nn.LayerNorm)
     assert not isinstance(built["s4dm-n256-noln"].embed_ln, torch.nn.LayerNorm)
+
+
+def test_long_horizon_warm_variant_trains_both_stages_and_reuses_the_first(tmp_path, monkeypatch):
+    """s4dm-n256-noln-warm at T = 1000 (--quick): the T = 100 s4dm-n256-noln stage trains first and gets its
+    own row, the T = 1000 stage starts from its checkpoint (grown embedding, its normalisation), the table
+    shows both stages, and a second sweep reuses everything."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, str(root / "benchmarks" / "long_horizon.py"), "--horizons", "1000", "--seeds", "0",
+           "--models", "s4dm-n256-noln-warm", "--no-graph", "--quick", "--eval-episodes", "2", "--out", str(out)]  # fmt: skip
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert [(r["model"], r["horizon"]) for r in rows] == [("s4dm-n256-noln", 100), ("s4dm-n256-noln-warm", 1000)]
+    first, second = out / "runs" / "DelayedCredit-T100-v0-s4dm-n256-noln-s0", out / "runs" / (
+        "DelayedCredit-T1000-v0-s4dm-n256-noln-warm-s0"
+    )
+    assert rows[1]["warm_from"] == first.name and rows[1]["warm_train_steps"] == 30
+    a, b = (json.loads((p / "config.json").read_text()) for p in (first, second))
+    # the second stage kept the first's normalisation: its own dataset's statistics differ (cue 10x rarer)
+    assert (a["max_ep_len"], b["max_ep_len"]) == (100, 1000) and b["state_std"] == a["state_std"]
+    wa, wb = load_file(first / "model.safetensors"), load_file(second / "model.safetensors")
+    assert wb["embed_timestep.weight"].shape[0] == 1000 and wa.keys() == wb.keys()
+    table = (out / "README.md").read_text()
+    assert "| t = 0 | 1000 | s4dm-n256-noln-warm | recurrent | 1 |" in table and "30 at T = 100, then 30" in table
+    again = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
+    assert len((out / "results.jsonl").read_text().splitlines()) == 2 and "warm start for T=" not in again.stdout
