@@ -15,6 +15,8 @@ evaluates in the env at target return 1:
              reused when its checkpoint is in runs/), then trained on at T from that checkpoint
              (`examples/train.py --init_from`; the timestep embedding grows, the T / 10 run's state
              normalisation is kept); its training time is both stages'
+    s4dm-n256-noln-stretch   the same curriculum with the T / 10 model's S4 step sizes Δ divided by 10 at the
+             start of the second stage (`--init_time_scale 10`), so its memory spans the 10x longer episode
     dt20     transformers.DecisionTransformerModel with K = 20, acting over a 20-step window
     dtlong   the Decision Transformer with the longest window run here, K = min(T, --dt-long-max)
     bc       the behaviour-cloning MLP on the current state
@@ -44,8 +46,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ROOT / "examples" / "train.py"
-MODELS = ("s4dm", "s4dm-n256-noln", "s4dm-n256-noln-warm", "dt20", "dt20-lr1e-2", "dtlong", "dtlong-lr1e-2", "bc")
-DEFAULT_MODELS = ("s4dm", "s4dm-n256-noln", "s4dm-n256-noln-warm", "dt20", "dtlong", "bc")
+MODELS = ("s4dm", "s4dm-n256-noln", "s4dm-n256-noln-warm", "s4dm-n256-noln-stretch", "dt20", "dt20-lr1e-2", "dtlong", "dtlong-lr1e-2", "bc")
+DEFAULT_MODELS = ("s4dm", "s4dm-n256-noln", "s4dm-n256-noln-stretch", "dt20", "dtlong", "bc")
 GRAPH = "GraphShortestPath-v0"
 
 # Child process: import examples/train.py and run its main, then add the run's wall time and peak memory.
@@ -79,7 +81,8 @@ def dataset_episodes(T: int, args: argparse.Namespace) -> int:
 # here), so the default there stays at 1000; pass --max-steps for longer runs.
 S4DM_STEPS = {100: 600, 1000: 3000, 10_000: 1000}
 DTLONG_STEPS = {100: 600, 1000: 400}
-# s4dm-n256-noln-warm: steps at T after the T / 10 stage (which takes S4DM_STEPS[T / 10]).
+# s4dm-n256-noln-warm and -stretch: steps at T after the T / 10 stage (which takes S4DM_STEPS[T / 10]).
+CURRICULUM = ("s4dm-n256-noln-warm", "s4dm-n256-noln-stretch")
 WARM_STEPS = {1000: 300, 10_000: 300}
 
 
@@ -95,7 +98,7 @@ def train_steps(T: int, model: str, args: argparse.Namespace) -> int:
         return args.max_steps
     if model.startswith("dtlong"):
         return DTLONG_STEPS.get(T, 400)
-    if model == "s4dm-n256-noln-warm":
+    if model in CURRICULUM:
         return WARM_STEPS.get(T, 300)
     return S4DM_STEPS.get(T, 1000)
 
@@ -236,14 +239,14 @@ def result_row(env_id: str, T: int, model: str, seed: int, dataset: str, argv: l
 
 
 def warm_stage(T: int, seed: int, args: argparse.Namespace, results_path: Path, done: set) -> dict:
-    """The curriculum's first stage for s4dm-n256-noln-warm at T: the s4dm-n256-noln run at T / 10 of this
+    """The curriculum's first stage for s4dm-n256-noln-warm or -stretch at T: the s4dm-n256-noln run at T / 10 of this
     seed, reused when runs/ holds its finished checkpoint at the default step count, trained (and recorded in
     results.jsonl, as that model's own row) otherwise. Returns its run folder, steps and training time."""
     from hf_s4dm.envs.delayed_credit import delayed_credit_id
 
     source = warm_source(T)
     if source is None:
-        raise ValueError(f"s4dm-n256-noln-warm needs a shorter horizon to start from; T={T} has none")
+        raise ValueError(f"the curriculum needs a shorter horizon to start from; T={T} has none")
     env_id = delayed_credit_id(source, long_cue=args.long_cue)
     steps = 30 if args.quick else S4DM_STEPS[source]
     run_dir = args.out / "runs" / f"{env_id}-s4dm-n256-noln-s{seed}"
@@ -289,7 +292,7 @@ def sweep(args: argparse.Namespace) -> None:
         for model in args.models:
             if env_id == GRAPH and model.startswith("dtlong"):
                 continue  # 20-step episodes: dt20 already sees them whole
-            if model == "s4dm-n256-noln-warm" and (env_id == GRAPH or warm_source(T) is None):
+            if model in CURRICULUM and (env_id == GRAPH or warm_source(T) is None):
                 continue  # no shorter horizon to start from
             if model.startswith("dtlong") and T > args.dt_long_max_horizon:
                 print(f"skip dtlong at T={T}: see --dt-long-max-horizon", flush=True)
@@ -308,9 +311,11 @@ def sweep(args: argparse.Namespace) -> None:
                     continue
                 argv = run_argv(env_id, T, model, seed, dataset, run_dir, args)
                 warm = None
-                if model == "s4dm-n256-noln-warm":
+                if model in CURRICULUM:
                     warm = warm_stage(T, seed, args, results_path, done)
                     argv += ["--init_from", str(warm["run_dir"])]
+                    if model == "s4dm-n256-noln-stretch":
+                        argv += ["--init_time_scale", str(T // warm_source(T))]
                 t0 = time.perf_counter()
                 cost = run_one(argv, run_dir)
                 row = result_row(env_id, T, model, seed, dataset, argv, run_dir, cost, time.perf_counter() - t0)

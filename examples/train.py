@@ -80,6 +80,13 @@ class ModelArguments:
             "run's output_dir), e.g. one trained on shorter episodes; embeddings grow to the new horizon"
         },
     )
+    init_time_scale: float = field(
+        default=1.0,
+        metadata={
+            "help": "S4DM with --init_from: divide the checkpoint's S4 step sizes Δ by this factor so its "
+            "memory spans that many times more steps (e.g. 10 going from T to 10 T)"
+        },
+    )
 
 
 # ModelArguments fields that are config attributes of the same name: with --init_from they come from the
@@ -196,6 +203,12 @@ def check_arguments(model_args: ModelArguments, data_args: DataArguments, eval_a
         raise ValueError(
             f"--eval_context must be auto, recurrent or an integer K, got {eval_args.eval_context!r}"
         )
+    if not (math.isfinite(model_args.init_time_scale) and model_args.init_time_scale > 0):
+        raise ValueError(f"--init_time_scale must be a positive number, got {model_args.init_time_scale}")
+    if model_args.init_time_scale != 1.0 and model_args.model_type != "s4dm":
+        raise ValueError("--init_time_scale rescales S4 step sizes; it is for --model_type s4dm only")
+    if model_args.init_time_scale != 1.0 and model_args.init_from is None:
+        raise ValueError("--init_time_scale rescales a checkpoint's step sizes; it needs --init_from")
     if model_args.init_from is not None and model_args.seed_preset:
         raise ValueError("--init_from takes the architecture from the checkpoint; drop --seed_preset")
     if eval_args.eval_context == "recurrent" and model_args.model_type == "dt":
@@ -400,6 +413,7 @@ def main(argv: list[str] | None = None) -> dict:
             max_length=max_length,
             dropout=model_args.dropout,
             architecture=asked,
+            time_scale=model_args.init_time_scale,
         )
         logger.info("initialised from %s (architecture, weights, state normalisation)", model_args.init_from)
     else:

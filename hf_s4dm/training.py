@@ -14,6 +14,7 @@ where needed (a length curriculum: train at T, go on at 10 T), for `examples/tra
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -178,6 +179,7 @@ def warm_start_model(
     max_length: int,
     dropout: float | None = None,
     architecture: dict[str, Any] | None = None,
+    time_scale: float = 1.0,
 ):
     """A `model_type` model with the architecture and weights of the checkpoint in `path`, sized for data with
     episodes up to `max_ep_len` steps and contexts up to `max_length` steps.
@@ -188,11 +190,20 @@ def warm_start_model(
     the embedding grows: the checkpoint's rows are copied and each new row is their mean (as transformers'
     `resize_token_embeddings` initialises new tokens), so a model trained at horizon T starts at 10 T from what
     it learned. Every other weight must match in name and shape, or ValueError names those that do not.
+
+    `time_scale` (S4DM only) divides every S4 layer's step size Δ by that factor: each kernel then spans
+    `time_scale` times as many steps, as S4 adapts to a signal sampled that much more finely. Going from T to
+    10 T, `time_scale=10` keeps a memory that reached across T steps reaching across 10 T (on
+    DelayedCredit, the T = 1000 model's cue is decodable from its T = 10000 answer-step states only so).
     """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     path = Path(path)
+    if not (isinstance(time_scale, (int, float)) and math.isfinite(time_scale) and time_scale > 0):
+        raise ValueError(f"--init_time_scale must be a positive number, got {time_scale!r}")
+    if time_scale != 1.0 and model_type != "s4dm":
+        raise ValueError("--init_time_scale rescales S4 step sizes; it is for --model_type s4dm only")
     config = load_warm_start_config(path, model_type)
     for name, value in (architecture or {}).items():
         have = getattr(config, name, None)
@@ -207,6 +218,8 @@ def warm_start_model(
         config.max_length = max(config.max_length, max_length)
     elif model_type == "dt":
         config.n_positions = max(config.n_positions, 3 * max_length)
+    if time_scale != 1.0:  # the record of Δ's initial range follows the rescaled Δ
+        config.dt_min, config.dt_max = config.dt_min / time_scale, config.dt_max / time_scale
     if dropout is not None:
         names = ("resid_pdrop", "embd_pdrop", "attn_pdrop") if model_type == "dt" else ("dropout",)
         for name in names:
@@ -245,5 +258,9 @@ def warm_start_model(
     for name, w in weights.items():
         if not torch.isfinite(w).all():
             raise ValueError(f"--init_from {path}: weight {name} holds NaN or inf; the checkpoint is corrupt")
+    if time_scale != 1.0:
+        for name in weights:
+            if name.endswith(".log_dt"):
+                weights[name] = weights[name] - math.log(time_scale)
     model.load_state_dict(weights, strict=True)
     return model

@@ -308,10 +308,10 @@ def test_long_horizon_s4dm_variants_reach_the_model_config(tmp_path):
     assert not isinstance(built["s4dm-n256-noln"].embed_ln, torch.nn.LayerNorm)
 
 
-def test_long_horizon_warm_variant_trains_both_stages_and_reuses_the_first(tmp_path, monkeypatch):
-    """s4dm-n256-noln-warm at T = 1000 (--quick): the T = 100 s4dm-n256-noln stage trains first and gets its
-    own row, the T = 1000 stage starts from its checkpoint (grown embedding, its normalisation), the table
-    shows both stages, and a second sweep reuses everything."""
+def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_path, monkeypatch):
+    """s4dm-n256-noln-warm and -stretch at T = 1000 (--quick): the T = 100 s4dm-n256-noln stage trains once
+    and gets its own row, both T = 1000 runs start from its checkpoint (grown embedding, its normalisation;
+    -stretch with Δ / 10), the table shows both stages, and a second sweep reuses everything."""
     import json
     import os
     import subprocess
@@ -324,11 +324,14 @@ def test_long_horizon_warm_variant_trains_both_stages_and_reuses_the_first(tmp_p
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     out = tmp_path / "out"
     cmd = [sys.executable, str(root / "benchmarks" / "long_horizon.py"), "--horizons", "1000", "--seeds", "0",
-           "--models", "s4dm-n256-noln-warm", "--no-graph", "--quick", "--eval-episodes", "2", "--out", str(out)]  # fmt: skip
+           "--models", "s4dm-n256-noln-warm", "s4dm-n256-noln-stretch", "--no-graph", "--quick", "--eval-episodes",
+           "2", "--out", str(out)]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
-    assert [(r["model"], r["horizon"]) for r in rows] == [("s4dm-n256-noln", 100), ("s4dm-n256-noln-warm", 1000)]
+    assert [(r["model"], r["horizon"]) for r in rows] == [
+        ("s4dm-n256-noln", 100), ("s4dm-n256-noln-warm", 1000), ("s4dm-n256-noln-stretch", 1000),
+    ]  # fmt: skip
     first, second = out / "runs" / "DelayedCredit-T100-v0-s4dm-n256-noln-s0", out / "runs" / (
         "DelayedCredit-T1000-v0-s4dm-n256-noln-warm-s0"
     )
@@ -338,7 +341,11 @@ def test_long_horizon_warm_variant_trains_both_stages_and_reuses_the_first(tmp_p
     assert (a["max_ep_len"], b["max_ep_len"]) == (100, 1000) and b["state_std"] == a["state_std"]
     wa, wb = load_file(first / "model.safetensors"), load_file(second / "model.safetensors")
     assert wb["embed_timestep.weight"].shape[0] == 1000 and wa.keys() == wb.keys()
+    stretch_dir = out / "runs" / "DelayedCredit-T1000-v0-s4dm-n256-noln-stretch-s0"
+    stretched = json.loads((stretch_dir / "config.json").read_text())
+    assert rows[2]["warm_from"] == first.name and stretched["dt_min"] == pytest.approx(a["dt_min"] / 10)
+    assert b["dt_min"] == a["dt_min"]
     table = (out / "README.md").read_text()
     assert "| t = 0 | 1000 | s4dm-n256-noln-warm | recurrent | 1 |" in table and "30 at T = 100, then 30" in table
     again = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
-    assert len((out / "results.jsonl").read_text().splitlines()) == 2 and "warm start for T=" not in again.stdout
+    assert len((out / "results.jsonl").read_text().splitlines()) == 3 and "warm start for T=" not in again.stdout

@@ -221,6 +221,23 @@ def test_init_from_grows_the_horizon_and_keeps_weights_and_normalisation(short_r
     assert rec.length == 1000 and rec.fault is None
 
 
+def test_init_time_scale_divides_the_step_sizes(short_run, tmp_path):
+    """--init_time_scale 10: every S4 layer's Δ is the checkpoint's / 10 (log Δ - ln 10); nothing else moves."""
+    out = tmp_path / "t1000-stretched"
+    main(
+        delayed_credit_args(out, "test/dc1000/behavior-v0", 1, lr="1e-12")
+        + ["--init_from", str(short_run), "--init_time_scale", "10"]
+    )
+    src, dst = load_file(short_run / "model.safetensors"), load_file(out / "model.safetensors")
+    log_dt = [k for k in src if k.endswith("log_dt")]
+    assert log_dt
+    for k in log_dt:
+        assert torch.allclose(dst[k], src[k] - np.log(10.0), rtol=0, atol=1e-6), k
+    assert torch.allclose(dst["embed_state.weight"], src["embed_state.weight"], rtol=0, atol=1e-9)
+    a, b = (json.loads((p / "config.json").read_text()) for p in (short_run, out))
+    assert b["dt_min"] == pytest.approx(a["dt_min"] / 10) and b["dt_max"] == pytest.approx(a["dt_max"] / 10)
+
+
 def test_init_from_goes_on_learning(short_run, tmp_path):
     out = tmp_path / "t1000-trained"
     main(delayed_credit_args(out, "test/dc1000/behavior-v0", 2) + ["--init_from", str(short_run)])
@@ -244,6 +261,10 @@ def test_init_from_bad_checkpoints_stop_before_training(short_run, tmp_path):
         run(short_run, "--model_type", "bc", "--context_length", "10")
     with pytest.raises(ValueError, match="hidden_size=16"):
         run(short_run, "--hidden_size", "32")
+    with pytest.raises(ValueError, match="init_time_scale must be a positive"):
+        run(short_run, "--init_time_scale", "0")
+    with pytest.raises(ValueError, match="needs --init_from"):
+        main(delayed_credit_args(tmp_path / "bad-warm", "test/dc1000/behavior-v0", 1) + ["--init_time_scale", "2"])
     with pytest.raises(ValueError, match="state_dim=9"):
         run(short_run, "--context_length", "10", dataset=DATASET)  # Hopper: 11-dimensional states
     no_weights = tmp_path / "no-weights"
