@@ -349,3 +349,20 @@ def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_pat
     assert "| t = 0 | 1000 | s4dm-n256-noln-warm | recurrent | 1 |" in table and "30 at T = 100, then 30" in table
     again = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
     assert len((out / "results.jsonl").read_text().splitlines()) == 3 and "warm start for T=" not in again.stdout
+
+    # the read-out diagnostic on the T = 100 checkpoint at T = 1000: one row per Δ scale, on 4 held-out episodes
+    sys.path.insert(0, str(root / "benchmarks"))
+    try:
+        import long_horizon_decode
+    finally:
+        sys.path.pop(0)
+    argv = ["--checkpoints", str(first), "--horizon", "1000", "--episodes", "16", "--dataset-episodes", "40",
+            "--scales", "1", "10", "--out", str(tmp_path / "decode.md")]  # fmt: skip
+    results = long_horizon_decode.main(argv)
+    assert [r["scale"] for r in results] == [1.0, 10.0]
+    for r in results:
+        assert 0 <= r["answer_right"] <= 1 and (r["answer_right"] * 16).is_integer()
+        assert 0 <= r["decodable"] <= 1 and (r["decodable"] * 4).is_integer()
+    assert (tmp_path / "decode.md").read_text().count("\n| ") == 3  # header + 2 rows
+    with pytest.raises(SystemExit):
+        long_horizon_decode.main(["--checkpoints", str(tmp_path / "nowhere"), "--horizon", "1000"])
