@@ -78,7 +78,8 @@ def dataset_episodes(T: int, args: argparse.Namespace) -> int:
 # for T / 10 steps it learns within ~450. The windowed DT at K = T is costlier per step (attention over 3T
 # tokens) and gets fewer.
 # At T = 10000 s4dm-n256-noln was still at chance after 3000 steps with a one-step cue (seeds 0, 1; ~6700 s each
-# here), so the default there stays at 1000; pass --max-steps for longer runs.
+# here), so the default there stays at 1000; pass --max-steps for longer runs. s4dm-n256-noln-stretch gets there
+# from the T = 1000 checkpoint in WARM_STEPS (all 3 seeds right on every episode after 300 steps).
 S4DM_STEPS = {100: 600, 1000: 3000, 10_000: 1000}
 DTLONG_STEPS = {100: 600, 1000: 400}
 # s4dm-n256-noln-warm and -stretch: steps at T after the T / 10 stage (which takes S4DM_STEPS[T / 10]).

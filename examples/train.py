@@ -3,6 +3,7 @@
     accelerate launch examples/train.py                          # embedded default: S4DM on a small Hopper set
     accelerate launch examples/train.py --model_type dt --dataset hf_s4dm/fetchpush/random-v0
     accelerate launch --multi_gpu --num_processes 2 examples/train.py --max_steps 200   # 2 CPU processes
+    accelerate launch examples/train.py --dataset LONGER --init_from RUN --init_time_scale 10   # length curriculum
     python examples/train.py --help
 
 With no `--dataset`, a small Hopper-v5 dataset is collected on first use from the real simulator (with the
