@@ -461,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
         help="run dtlong only up to this T (its evaluation costs T forwards of 3K tokens)",
     )  # fmt: skip
     parser.add_argument(
-        "--dt-long-seeds", type=int, default=1, help="seeds for dtlong at T >= 1000 (the first N of --seeds)"
+        "--dt-long-seeds", type=int, default=3,
+        help="seeds for dtlong at T >= 1000 (the first N of --seeds; each costs ~30 min here)",
     )
     parser.add_argument("--quick", action="store_true", help="tiny datasets and 30 training steps")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "long_horizon")
