@@ -528,4 +528,11 @@ def _fmt(x) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    finally:
+        # Tear the (gloo) process group down before the interpreter exits: left to exit-time destructors, a
+        # rank's communication threads can still be joinable and abort it ("terminate called without an
+        # active exception") after a successful run.
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
