@@ -259,7 +259,8 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         if cache is None:
             if prev_actions is not None:
                 raise ValueError("step: prev_actions must be None on the first call (cache=None)")
-            # each kernel discretises once and again only after its parameters change (not per episode)
+            # a new rollout: every step matrix is rebuilt from the weights as they are now (ssm_step_cache)
+            self._step_embedding_cache = None
             cache = S4DecisionCache(layer_states=[blk.default_state(B, states.device) for blk in self.blocks])
         elif prev_actions is None:
             raise ValueError(
@@ -299,8 +300,9 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         return self.predict_action(x), cache
 
     def _step_embedding(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The action, return and state embeddings as one block-diagonal linear map, rebuilt only after any of
-        their parameters changed: weight (3H, act_dim + 1 + state_dim), bias (3H,)."""
+        """The action, return and state embeddings as one block-diagonal linear map, built at the start of each
+        rollout (and again if the signature shows a change mid-rollout): weight (3H, act_dim + 1 + state_dim),
+        bias (3H,)."""
         parts = (self.embed_action, self.embed_return, self.embed_state)
         signature = tuple((p.data_ptr(), p._version) for m in parts for p in (m.weight, m.bias))
         cached = getattr(self, "_step_embedding_cache", None)

@@ -228,3 +228,26 @@ def test_bad_arguments_say_what_is_wrong():
         evaluate(tiny_model("dt", "Hopper-v5"), env_id="Hopper-v5", context="recurrent", progress=False)
     with pytest.raises(ValueError, match="unknown environment"):
         evaluate(fetch, env_id="Pong-v5", progress=False)
+
+
+@pytest.mark.parametrize("how", ["load_state_dict", "param_data_copy"])
+def test_evaluate_acts_with_weights_written_in_place(how):
+    """The evaluator after `load_state_dict` or `param.data.copy_` (which no version counter sees) plays the
+    episodes of the model whose weights were written, not those of the weights its step caches were built from."""
+    import torch
+
+    torch.manual_seed(0)
+    model = tiny_model("s4dm", "Hopper-v5")
+    torch.manual_seed(1)
+    other = tiny_model("s4dm", "Hopper-v5")
+    kwargs = dict(n_episodes=2, target_return=3600, seed=5, progress=False)
+    first = [e.episode_return for e in evaluate(model, **kwargs).episodes]  # builds the step caches
+    expected = [e.episode_return for e in evaluate(other, **kwargs).episodes]
+    assert first != expected
+    if how == "load_state_dict":
+        model.load_state_dict(other.state_dict())
+    else:
+        with torch.no_grad():
+            for p, q in zip(model.parameters(), other.parameters()):
+                p.data.copy_(q.data)
+    assert [e.episode_return for e in evaluate(model, **kwargs).episodes] == expected

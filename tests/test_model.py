@@ -320,20 +320,41 @@ def test_parameter_count_script_prints_the_three_models():
     assert f"{sum(p.numel() for p in s4.parameters()):,}" in proc.stdout
 
 
+def _change_weights(model: S4DecisionModel, how: str, batch: dict[str, torch.Tensor]) -> None:
+    """Change every parameter of `model` in place, the way `how` does it in real use."""
+    if how in ("sgd", "adamw_fused"):  # the Trainer's default in transformers 5 is fused AdamW
+        model.train()
+        optimizer = (
+            torch.optim.SGD(model.parameters(), lr=0.5)
+            if how == "sgd"
+            else torch.optim.AdamW(model.parameters(), lr=0.05, fused=True)
+        )
+        model(**batch).action_preds.square().sum().backward()
+        optimizer.step()
+        model.eval()
+        return
+    torch.manual_seed(1)
+    other = S4DecisionModel(model.config).eval()  # the same architecture, other weights
+    if how == "load_state_dict":
+        model.load_state_dict(other.state_dict())
+    else:  # writes through .data: no version counter sees them
+        with torch.no_grad():
+            for p, q in zip(model.parameters(), other.parameters()):
+                p.data.copy_(q.data)
+
+
 @pytest.mark.parametrize("mode,init", MODES)
-def test_step_follows_an_optimizer_step(mode, init):
-    """`step` caches the fused a/R/s embedding and each layer's closed forms; after the parameters change in
-    place (an optimizer step) it must rebuild them and still reproduce `forward`."""
+@pytest.mark.parametrize("how", ["sgd", "adamw_fused", "load_state_dict", "param_data_copy"])
+def test_step_follows_every_weight_change(mode, init, how):
+    """`step` caches the fused a/R/s embedding and each layer's closed forms. After the parameters change in
+    place, by any route (fused AdamW and `.data` writes leave `_version` alone), the next rollout must act with
+    the new weights and still reproduce `forward`."""
     model = small_model(mode, init)
     batch = random_batch(model, B=2, L=30)
     before = run_steps(model, batch)  # fills the caches
-    model.train()
-    optimizer = torch.optim.SGD(model.parameters(), lr=0.5)
-    model(**batch).action_preds.square().sum().backward()
-    optimizer.step()
-    model.eval()
+    _change_weights(model, how, batch)
     with torch.no_grad():
         conv = model(**batch).action_preds
     after = run_steps(model, batch)
-    assert (conv - before).abs().max().item() > 1e-3  # the update did change the policy
+    assert (conv - before).abs().max().item() > 1e-3  # the change did change the policy
     assert (conv - after).abs().max().item() <= 1e-4

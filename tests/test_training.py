@@ -278,3 +278,29 @@ def test_init_from_bad_checkpoints_stop_before_training(short_run, tmp_path):
     (corrupt / "model.safetensors").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="model.safetensors could not be read"):
         run(corrupt)
+
+
+def test_in_training_rollouts_act_with_the_current_weights(minari_dir, tmp_path):
+    """The Trainer's default optimiser (fused AdamW) updates weights without bumping `_version`. S4DM's
+    evaluation at the last step, in the training process, must play exactly the episodes that the saved
+    checkpoint plays from a fresh process with the same seeds; an evaluation earlier in the run has filled
+    the step caches with older weights."""
+    out = tmp_path / "s4dm"
+    main(base_args(out, "s4dm", 8) + ["--eval_steps", "4", "--save_strategy", "no", "--learning_rate", "3e-3"])
+    rows = [json.loads(line) for line in (out / "rollouts.jsonl").read_text().splitlines()]
+    assert sorted({r["step"] for r in rows}) == [4, 8]
+    last = [r for r in rows if r["step"] == 8]
+    code = (
+        "import json, sys, hf_s4dm; from transformers import AutoModel; from hf_s4dm.evaluation import evaluate\n"
+        "m = AutoModel.from_pretrained(sys.argv[1])\n"
+        "print(json.dumps([[e['episode_return'] for e in "
+        "evaluate(m, n_episodes=2, target_return=t, seed=10_000, progress=False).to_dict()['episodes']]"
+        " for t in m.config.target_returns]))"
+    )
+    fresh = json.loads(
+        subprocess.run(
+            [sys.executable, "-c", code, str(out)], capture_output=True, text=True, check=True
+        ).stdout.splitlines()[-1]
+    )
+    in_training = [[e["episode_return"] for e in r["episodes"]] for r in last]
+    assert in_training == fresh

@@ -90,9 +90,9 @@ class S4Layer(nn.Module):
             raise ValueError("S4Layer: a bidirectional layer sees the future and has no recurrent step")
 
     def setup_step(self, force: bool = False) -> None:
-        """Discretise the kernel once for `step`; a no-op while the parameters are unchanged, unless `force`.
+        """Discretise the kernel for `step`; `default_state` forces it at the start of every rollout.
 
-        `step` also re-discretises by itself when a parameter changed (optimizer step, load_state_dict, .to()).
+        Without `force` it is a no-op while the parameter signature is unchanged (the mid-rollout fast path).
         """
         self._check_recurrent()
         self.kernel.setup_step(force)
@@ -100,8 +100,13 @@ class S4Layer(nn.Module):
             self._runs.store(self)  # closed forms per run length, built on first use
 
     def default_state(self, batch_size: int, device: torch.device | str | None = None) -> torch.Tensor:
-        """Zero recurrent state (H, B, N/2), complex128: channel-major, one mode of each conjugate pair."""
+        """Zero recurrent state (H, B, N/2), complex128: channel-major, one mode of each conjugate pair.
+
+        A rollout starts here, so this also rebuilds the step matrices from the parameters as they are now
+        (see ssm_step_cache: the rule that keeps them from outliving a weight change).
+        """
         self._check_recurrent()
+        self.setup_step(force=True)
         return self.kernel.default_state(batch_size, device)
 
     @torch.no_grad()
@@ -132,7 +137,7 @@ class S4Layer(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The unchecked hot path of `step`: u (B, c, H), state (H, B, N/2) complex128 -> (y (B, c, H) float32,
         or (B, 1, H) for the last token only with `last_only`; the state after the run)."""
-        if not self._runs.fresh(self):  # never set up, or a parameter changed since: stale matrices are wrong
+        if not self._runs.fresh(self):  # never set up, or changed mid-rollout through a visible in-place write
             self.setup_step()
         runs = self._runs.tensors
         key = (u.shape[1], last_only)

@@ -1,4 +1,16 @@
-"""What `setup_step` computes once for the recurrence, and a check that it still matches the parameters."""
+"""What `setup_step` computes for the recurrence, and when it is rebuilt.
+
+The rule, the cheapest one that is always right: **the step matrices belong to one rollout.** Every rollout
+starts from `S4Layer.default_state` (and `S4DecisionModel.step` with `cache=None`, which calls it for each
+block), and that rebuilds them from the parameters as they are at that moment. A rollout never spans an
+optimiser step (`step` runs under `no_grad`, in eval mode, between training steps), so whatever updated the
+weights before it (fused or foreach AdamW, 8-bit optimisers, FSDP/DeepSpeed, `load_state_dict`, writes
+through `param.data`) is seen. Rebuilding costs one discretisation per layer per rollout, not per step.
+
+Within a rollout the parameter signature `(data_ptr, _version)` is a fast path that catches the changes it
+can see (an in-place write that bumps `_version`, `.to()`); nothing relies on it for correctness: fused AdamW
+and `param.data` writes leave `_version` alone.
+"""
 
 from __future__ import annotations
 
@@ -17,9 +29,7 @@ def _parameters(module: nn.Module, recurse: bool) -> list:
 
 
 def _signature(module: nn.Module, recurse: bool) -> list:
-    # An optimizer step, load_state_dict or any in-place write bumps `_version`; `.to()` (new dtype or device)
-    # or replacing the parameter changes `data_ptr`. Writes through `param.data` bypass both: call
-    # setup_step() after those.
+    # A fast path only, never relied on: see the module docstring.
     return [(p.data_ptr(), p._version) for p in _parameters(module, recurse)]
 
 
