@@ -53,11 +53,17 @@ class ModelArguments:
     model_type: str = field(
         default="s4dm", metadata={"help": "s4dm | dt (transformers.DecisionTransformerModel) | bc"}
     )
-    hidden_size: int = field(default=128, metadata={"help": "embedding width (DT reference: 128)"})
-    n_layer: int = field(default=3, metadata={"help": "S4 blocks / GPT-2 blocks / MLP hidden layers"})
-    d_state: int = field(default=64, metadata={"help": "S4DM: SSM state size N (seed 000 grid: 128, 256)"})
-    mode: str = field(default="dplr", metadata={"help": "S4DM: dplr (S4, HiPPO-LegS) | diag (S4D)"})
-    init: str = field(default="legs", metadata={"help": "S4DM: A init; legs, or lin | inv for diag"})
+    # None = the model's own default: S4DecisionConfig's (or --seed_preset's) for S4DM, the DT reference's
+    # (hidden 128, 3 layers) for DT and BC. A value given here overrides the preset.
+    hidden_size: int | None = field(default=None, metadata={"help": "embedding width (default 128)"})
+    n_layer: int | None = field(
+        default=None, metadata={"help": "S4 blocks / GPT-2 blocks / MLP hidden layers (default 3; preset 16)"}
+    )
+    d_state: int | None = field(
+        default=None, metadata={"help": "S4DM: SSM state size N (default 64; seed 000 grid 128, 256; preset 256)"}
+    )
+    mode: str | None = field(default=None, metadata={"help": "S4DM: dplr (S4, HiPPO-LegS) | diag (S4D)"})
+    init: str | None = field(default=None, metadata={"help": "S4DM: A init; legs, or lin | inv for diag"})
     token_layout: str = field(default="interleaved", metadata={"help": "S4DM: interleaved (R, s, a) | fused"})
     dt_min: float | None = field(
         default=None, metadata={"help": "S4DM: smallest initial step size Δ (default 1e-3; ~1/horizon for long ones)"}
@@ -241,30 +247,26 @@ def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep
     if model_args.model_type == "s4dm":
         kwargs = dict(
             common,
-            hidden_size=model_args.hidden_size,
-            n_layer=model_args.n_layer,
-            d_state=model_args.d_state,
-            mode=model_args.mode,
-            init=model_args.init,
             token_layout=model_args.token_layout,
             max_length=max_length,
             prenorm=model_args.prenorm,
             embed_layer_norm=model_args.embed_layer_norm,
         )
-        if model_args.dropout is not None:
-            kwargs["dropout"] = model_args.dropout
-        if model_args.dt_min is not None:
-            kwargs["dt_min"] = model_args.dt_min
+        for name in ("hidden_size", "n_layer", "d_state", "mode", "init", "dropout", "dt_min"):
+            if getattr(model_args, name) is not None:  # else the config's (or the preset's) default
+                kwargs[name] = getattr(model_args, name)
         config = (
             S4DecisionConfig.seed_preset(**kwargs) if model_args.seed_preset else S4DecisionConfig(**kwargs)
         )
         return S4DecisionModel(config)
+    hidden_size = model_args.hidden_size or 128  # DT reference width and depth, BC at the same size
+    n_layer = model_args.n_layer or 3
     if model_args.model_type == "dt":
         p = 0.1 if model_args.dropout is None else model_args.dropout
         config = DecisionTransformerConfig(
             **common,
-            hidden_size=model_args.hidden_size,
-            n_layer=model_args.n_layer,
+            hidden_size=hidden_size,
+            n_layer=n_layer,
             n_head=model_args.n_head,
             n_positions=max(1024, 3 * max_length),
             resid_pdrop=p,
@@ -274,8 +276,8 @@ def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep
         return DecisionTransformerModel(config)
     config = BehaviorCloningConfig(
         **common,
-        hidden_size=model_args.hidden_size,
-        n_layer=model_args.n_layer,
+        hidden_size=hidden_size,
+        n_layer=n_layer,
         context_steps=model_args.context_steps,
         dropout=0.1 if model_args.dropout is None else model_args.dropout,
     )

@@ -304,3 +304,18 @@ def test_in_training_rollouts_act_with_the_current_weights(minari_dir, tmp_path)
     )
     in_training = [[e["episode_return"] for e in r["episodes"]] for r in last]
     assert in_training == fresh
+
+
+def test_seed_preset_is_the_seed_model_and_given_flags_override_it():
+    """`--seed_preset` alone gives seed 000's model (N = 256, 16 layers, dplr); a flag given beside it wins."""
+    from train import build_model, parse_args
+
+    def config(*argv):
+        model_args = parse_args(["--model_type", "s4dm", *argv])[0]
+        return build_model(model_args, state_dim=11, act_dim=3, max_ep_len=1000, max_length=20).config
+
+    preset = config("--seed_preset", "true")
+    assert (preset.d_state, preset.n_layer, preset.mode, preset.dropout) == (256, 16, "dplr", 0.2)
+    assert (config("--seed_preset", "true", "--n_layer", "4").n_layer, preset.hidden_size) == (4, 128)
+    plain = config()
+    assert (plain.d_state, plain.n_layer) == (hf_s4dm.S4DecisionConfig().d_state, hf_s4dm.S4DecisionConfig().n_layer)
