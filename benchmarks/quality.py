@@ -1,0 +1,556 @@
+"""Decision quality on the seeds' own tasks: seed 000's MuJoCo Table 1 and seed 001's Fetch Table 2, rebuilt.
+
+Every run trains one model (S4DM, the stock Decision Transformer or BC) on one reference dataset with one seed
+through the real `examples/train.py` and its Trainer, and is rolled out in the real simulator after every
+iteration (`--eval-every` optimiser steps) at the high and the low target return. The final checkpoint is then
+evaluated again **in a fresh process** with the same episode seeds; the row records both, and whether they
+agree episode for episode.
+
+    python benchmarks/quality.py --suite lr        # the learning-rate search (one dataset, one seed)
+    python benchmarks/quality.py --suite mujoco    # {hopper, halfcheetah, walker2d} x {medium, medium-replay}
+    python benchmarks/quality.py --suite fetch     # {reach, push, pickandplace, slide} x {random, 90-10, expert}
+    python benchmarks/quality.py --report-only     # tables and plots from results.jsonl alone
+
+Resumable: one JSON row per finished run in `results/quality/results.jsonl`; a second invocation skips the
+runs that have a row (and the ones another live sweep holds), so a sweep killed at the end of a session
+continues where it stopped. `--jobs 2` runs two trainings at once (1 torch thread each). Runs of a suite go
+in the order that fills the tables soonest: seed 0 of every cell first, then seed 1, then seed 2.
+
+Fairness: every model gets the same data, optimiser steps, batch size, evaluation seeds and targets; each
+model's learning rate is its best in the `lr` suite (the one with the highest last-iteration return), or
+`DEFAULT_LR` before that suite has run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN = ROOT / "examples" / "train.py"
+OUT = ROOT / "results" / "quality"
+MODELS = ("s4dm", "dt", "bc")
+MUJOCO = tuple(f"{env}-{kind}" for env in ("hopper", "halfcheetah", "walker2d") for kind in ("medium", "medium-replay"))
+FETCH = tuple(
+    f"fetch{task}-{kind}" for task in ("reach", "push", "pickandplace", "slide") for kind in ("random", "90-10", "expert")
+)
+LR_DATASET = "hopper-medium"
+LR_GRID = (1e-4, 3e-4, 1e-3, 3e-3)
+DEFAULT_LR = {"s4dm": 1e-3, "dt": 1e-3, "bc": 1e-3}
+
+# Episodes per dataset: about 50k-120k steps each, the most this 2-core machine builds and trains on in a
+# session (seed 000 used D4RL's 1M medium / 200k-400k medium-replay steps; seed 001 40k Fetch episodes).
+EPISODES = {
+    "hopper-medium": 200, "hopper-medium-replay": 600,
+    "halfcheetah-medium": 100, "halfcheetah-medium-replay": 100,
+    "walker2d-medium": 120, "walker2d-medium-replay": 400,
+    **{name: 1000 for name in FETCH},
+}  # fmt: skip
+SUITES = {
+    # suite: (datasets, steps, evaluate every, episodes per evaluation, evaluation horizon, seeds)
+    "lr": ((LR_DATASET,), 2000, 1000, 10, None, (0,)),
+    "mujoco": (MUJOCO, 2000, 500, 10, None, (0, 1, 2)),
+    "fetch": (FETCH, 2000, 500, 100, 100, (0, 1, 2)),
+}
+
+# The seeds' own numbers. Seed 000 Table 1 (D4RL v2 data, max over iterations of the 3-seed mean) and Table 2
+# (% of seed 000's own expert returns, its Table 4); seed 001 Table 2 (DT, best epoch, 100 trials).
+SEED000 = {
+    "halfcheetah-medium": {"data_max": 5309.38, "data_mean": 4770.33, "s4dm": 5134.56, "dt": 4961.148, "bc": 4437.66,
+                           "pct": {"s4dm": 48.2, "dt": 46.6, "bc": 41.6}},
+    "hopper-medium": {"data_max": 3222.36, "data_mean": 1422.06, "s4dm": 2438.59, "dt": 1707.403, "bc": 1893.73,
+                      "pct": {"s4dm": 69.3, "dt": 48.3, "bc": 53.7}},
+    "walker2d-medium": {"data_max": 4226.94, "data_mean": 2852.09, "s4dm": 3787.78, "dt": 3249.886, "bc": 3355.53,
+                        "pct": {"s4dm": 77.0, "dt": 66.1, "bc": 68.2}},
+    "halfcheetah-medium-replay": {"data_max": 4985.14, "data_mean": 3093.29, "s4dm": 4654.11, "dt": 3873.734,
+                                  "bc": -0.95, "pct": {"s4dm": 43.7, "dt": 36.3, "bc": -0.01}},
+    "hopper-medium-replay": {"data_max": 3192.93, "data_mean": 467.30, "s4dm": 2686.72, "dt": 1460.075, "bc": 1039.16,
+                             "pct": {"s4dm": 76.4, "dt": 41.2, "bc": 29.2}},
+    "walker2d-medium-replay": {"data_max": 4132.00, "data_mean": 682.70, "s4dm": 3450.24, "dt": 2402.301,
+                               "bc": 1010.17, "pct": {"s4dm": 70.1, "dt": 48.8, "bc": 20.5}},
+}  # fmt: skip
+SEED001_SUCCESS = {  # task -> {kind: (50 steps, 100 steps)}; the 90/10 Slide cell at 50 steps is blank there
+    "reach": {"random": (9, 100), "90-10": (9, 100), "expert": (100, 100)},
+    "push": {"random": (14, 13), "90-10": (13, 24), "expert": (55, 73)},
+    "pickandplace": {"random": (7, 7), "90-10": (6, 50), "expert": (82, 96)},
+    "slide": {"random": (0, 2), "90-10": (None, 3), "expert": (4, 4)},
+}
+GOALS_FETCH_EXPERT_50 = {"reach": 100, "push": 90, "pickandplace": 95, "slide": 40}
+
+_write_lock = threading.Lock()
+
+
+# ---------------------------------------------------------------------------------------------------- planning
+def run_name(suite: str, dataset: str, model: str, seed: int, lr: float) -> str:
+    tag = f"-lr{lr:g}" if suite == "lr" else ""
+    return f"{dataset}-{model}{tag}-s{seed}"
+
+
+def read_rows(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    rows = []
+    for i, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{path}, line {i}: not valid JSON ({exc.msg}); fix or delete that line") from exc
+    return rows
+
+
+def last_return(row: dict, target_index: int = 0) -> float:
+    """Mean return of the row's last in-training evaluation at its high target."""
+    evs = [e for e in row["evaluations"] if e["target_index"] == target_index]
+    last = max(evs, key=lambda e: e["step"])
+    return float(np.mean([ep["episode_return"] for ep in last["episodes"]]))
+
+
+def learning_rates(rows: list[dict]) -> dict[str, float]:
+    """Each model's best learning rate in the `lr` suite by last-iteration return (`DEFAULT_LR` before it ran)."""
+    lrs = dict(DEFAULT_LR)
+    for model in MODELS:
+        searched = [r for r in rows if r["suite"] == "lr" and r["model"] == model]
+        if searched:
+            lrs[model] = max(searched, key=last_return)["learning_rate"]
+    return lrs
+
+
+def plan(args: argparse.Namespace, rows: list[dict]) -> list[dict]:
+    """The runs of the chosen suite, seed-major, each a dict of what `train_argv` needs."""
+    datasets, steps, every, episodes, horizon, seeds = SUITES[args.suite]
+    datasets = args.datasets or datasets
+    seeds = args.seeds if args.seeds is not None else seeds
+    steps = args.max_steps or steps
+    every = args.eval_every or every
+    episodes = args.eval_episodes or episodes
+    lrs = learning_rates(rows)
+    runs = []
+    for seed in seeds:
+        for dataset in datasets:
+            for model in args.models:
+                grid = args.learning_rates or (LR_GRID if args.suite == "lr" else (lrs[model],))
+                for lr in grid:
+                    runs.append(
+                        dict(suite=args.suite, dataset=dataset, model=model, seed=seed, learning_rate=lr,
+                             max_steps=steps, eval_every=every, eval_episodes=episodes, eval_horizon=horizon,
+                             size=args.size or EPISODES[dataset], batch=args.batch_size,
+                             extra=shlex.split(args.train_args or ""),
+                             name=run_name(args.suite, dataset, model, seed, lr))
+                    )  # fmt: skip
+    return runs
+
+
+def train_argv(run: dict, dataset_id: str, out: Path) -> list[str]:
+    """examples/train.py arguments: the project's defaults for each model, the run's lr, steps and seed."""
+    argv = [
+        "--dataset", dataset_id, "--model_type", run["model"], "--output_dir", str(out), "--overwrite_output_dir",
+        "--seed", str(run["seed"]), "--learning_rate", f"{run['learning_rate']:g}",
+        "--max_steps", str(run["max_steps"]), "--eval_steps", str(run["eval_every"]),
+        "--save_strategy", "no", "--per_device_train_batch_size", str(run["batch"]),
+        "--eval_episodes", str(run["eval_episodes"]), "--logging_steps", "50", "--disable_tqdm", "true",
+        "--report_to", "none",
+    ]  # fmt: skip
+    if run["eval_horizon"]:
+        argv += ["--eval_max_episode_steps", str(run["eval_horizon"])]
+    return argv + run["extra"]
+
+
+# ---------------------------------------------------------------------------------------------------- running
+def ensure_dataset(name: str, size: int) -> tuple[str, dict]:
+    """Build (once) the reference dataset; returns its Minari id and its return statistics."""
+    from hf_s4dm.data.reference import build_reference_dataset
+
+    ds = build_reference_dataset(name, size=size, progress=False)
+    returns = [float(np.sum(ep.rewards)) for ep in ds.iterate_episodes()]
+    stats = {
+        "episodes": len(returns), "steps": int(ds.total_steps), "return_max": max(returns),
+        "return_mean": float(np.mean(returns)), "return_min": min(returns),
+    }  # fmt: skip
+    return ds.spec.dataset_id, stats
+
+
+_FRESH = """
+import json, sys
+import hf_s4dm
+from transformers import AutoModel
+from hf_s4dm.evaluation import evaluate
+run, episodes, seed, horizon = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+model = AutoModel.from_pretrained(run)
+result = evaluate(model, n_episodes=episodes, target_return=model.config.target_returns[0], seed=seed,
+                  max_episode_steps=int(horizon) if horizon != "none" else None, progress=False)
+print(json.dumps([e.episode_return for e in result.episodes]))
+"""
+
+
+def _running_elsewhere(run_dir: Path) -> bool:
+    lock = run_dir / "sweep.pid"
+    if not lock.is_file():
+        return False
+    try:
+        pid = int(lock.read_text())
+        os.kill(pid, 0)
+    except (ValueError, ProcessLookupError, PermissionError):
+        return False
+    return pid != os.getpid()
+
+
+def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
+    """Train, read the in-training evaluations, re-evaluate the final checkpoint in a fresh process; one row."""
+    out = runs_dir / run["name"]
+    if _running_elsewhere(out):
+        print(f"skip {run['name']}: another sweep runs it", flush=True)
+        return None
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep.pid").write_text(str(os.getpid()))
+    dataset_id, data = ensure_dataset(run["dataset"], run["size"])
+    argv = train_argv(run, dataset_id, out)
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+    start = time.perf_counter()
+    with open(out / "train.log", "w") as log:
+        proc = subprocess.run([sys.executable, str(TRAIN), *argv], stdout=log, stderr=subprocess.STDOUT, env=env,
+                              cwd=ROOT)  # fmt: skip
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        tail = "\n".join((out / "train.log").read_text().splitlines()[-15:])
+        raise RuntimeError(f"{run['name']} failed (exit {proc.returncode}), {out / 'train.log'}:\n{tail}")
+    config = json.loads((out / "config.json").read_text())
+    targets = [float(t) for t in config["target_returns"]]
+    evaluations = []
+    for line in (out / "rollouts.jsonl").read_text().splitlines():
+        rec = json.loads(line)
+        evaluations.append({
+            "step": rec["step"], "target_return": rec["target_return"],
+            "target_index": targets.index(float(rec["target_return"])), "max_episode_steps": rec["max_episode_steps"],
+            "episodes": [{k: e[k] for k in ("seed", "episode_return", "length", "success", "first_success_step",
+                                             "fault")} for e in rec["episodes"]],
+        })  # fmt: skip
+    fresh = subprocess.run(
+        [sys.executable, "-c", _FRESH, str(out), str(run["eval_episodes"]), str(10_000), str(run["eval_horizon"] or "none")],
+        capture_output=True, text=True, env=env, cwd=ROOT,
+    )  # fmt: skip
+    if fresh.returncode != 0:
+        raise RuntimeError(f"{run['name']}: fresh-process evaluation failed:\n{fresh.stderr[-2000:]}")
+    fresh_returns = json.loads(fresh.stdout.splitlines()[-1])
+    last_high = max((e for e in evaluations if e["target_index"] == 0), key=lambda e: e["step"])
+    in_process = [e["episode_return"] for e in last_high["episodes"]]
+    row = {
+        **{k: run[k] for k in ("name", "suite", "dataset", "model", "seed", "learning_rate", "max_steps",
+                               "eval_every", "eval_episodes", "eval_horizon", "batch")},
+        "env_id": config["env_id"], "dataset_id": dataset_id, "data": data, "targets": targets,
+        "n_parameters": _n_parameters(out), "wall_s": round(wall, 1),
+        "machine": f"{platform.node()} {os.cpu_count()} cpus", "argv": argv,
+        "evaluations": evaluations,
+        "fresh_check": {"step": last_high["step"], "returns": fresh_returns,
+                        "equal": [round(x, 6) for x in fresh_returns] == [round(x, 6) for x in in_process]},
+    }  # fmt: skip
+    with _write_lock, open(results, "a", encoding="utf-8") as f:
+        f.write(json.dumps(row) + "\n")
+    (out / "sweep.pid").unlink(missing_ok=True)
+    print(f"done {run['name']}: last return {last_return(row):.1f} in {wall:.0f} s, fresh-process check "
+          f"{'equal' if row['fresh_check']['equal'] else 'DIFFERS'}", flush=True)  # fmt: skip
+    return row
+
+
+def _n_parameters(run_dir: Path) -> int:
+    from safetensors import safe_open
+
+    with safe_open(run_dir / "model.safetensors", "pt") as f:
+        return int(sum(math.prod(f.get_slice(k).get_shape()) for k in f.keys()))
+
+
+def sweep(args: argparse.Namespace) -> None:
+    results = args.out / "results.jsonl"
+    rows = read_rows(results)
+    done = {r["name"] for r in rows}
+    todo = [r for r in plan(args, rows) if r["name"] not in done]
+    print(f"{args.suite}: {len(todo)} runs to go ({len(done)} rows in {results})", flush=True)
+    if args.dry_run:
+        for r in todo:
+            print(r["name"], f"lr {r['learning_rate']:g}, {r['max_steps']} steps, {r['size']} episodes")
+        return
+    args.out.mkdir(parents=True, exist_ok=True)
+    # datasets first, one at a time: two jobs must not build the same dataset at once
+    for name, size in sorted({(r["dataset"], r["size"]) for r in todo}):
+        ensure_dataset(name, size)
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        for fut in [pool.submit(run_one, r, results, args.out / "runs") for r in todo]:
+            fut.result()
+    report(args.out)
+
+
+# ---------------------------------------------------------------------------------------------------- report
+def _seed_means(rows: list[dict], target_index: int, value) -> dict[int, list[float]]:
+    """step -> one value per seed (the seed's mean over its episodes of `value(episode, evaluation)`)."""
+    by_step: dict[int, list[float]] = defaultdict(list)
+    for row in rows:
+        for ev in row["evaluations"]:
+            if ev["target_index"] == target_index:
+                by_step[ev["step"]].append(float(np.mean([value(ep, ev) for ep in ev["episodes"]])))
+    return dict(sorted(by_step.items()))
+
+
+def _mean_se(values: list[float]) -> tuple[float, float]:
+    v = np.asarray(values, dtype=np.float64)
+    return float(v.mean()), (float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else float("nan"))
+
+
+def curve(rows: list[dict], target_index: int = 0, value=None) -> list[tuple[int, float, float, int]]:
+    """(step, seed mean, s.e. over seeds, seeds) per iteration; steps where not every seed evaluated are left out."""
+    value = value or (lambda ep, ev: ep["episode_return"])
+    n = len(rows)
+    return [(s, *_mean_se(v), len(v)) for s, v in _seed_means(rows, target_index, value).items() if len(v) == n]
+
+
+def success_within(horizon: int):
+    def value(ep: dict, ev: dict) -> float:
+        first = ep.get("first_success_step")
+        return float(first is not None and first < horizon)
+
+    return value
+
+
+def _cell(points, fn=None, digits=1, pct=False) -> tuple[str, str]:
+    """'max (step)' and 'last' cells from a curve: mean ± s.e. over seeds."""
+    if not points:
+        return "—", "—"
+    fn = fn or (lambda x: x)
+    scale = 100 if pct else 1
+
+    def fmt(p):
+        mean, se = fn(p[1]) * scale, abs(fn(p[1] + (0 if math.isnan(p[2]) else p[2])) - fn(p[1])) * scale
+        return f"{mean:.{digits}f}" + ("" if math.isnan(p[2]) else f" ± {se:.{digits}f}")
+
+    best = max(points, key=lambda p: p[1])
+    return f"{fmt(best)} ({best[0]})", fmt(points[-1])
+
+
+def _group(rows: list[dict], suite: str) -> dict[tuple[str, str], list[dict]]:
+    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for r in rows:
+        if r["suite"] == suite:
+            groups[(r["dataset"], r["model"])].append(r)
+    return groups
+
+
+def mujoco_section(rows: list[dict], out: Path) -> list[str]:
+    from hf_s4dm.envs.specs import normalized_score, seed_normalized_score
+
+    groups = _group(rows, "mujoco")
+    if not groups:
+        return []
+    lines = [
+        "## MuJoCo (seed 000 Table 1 layout)",
+        "",
+        "Ours: rebuilt `-v5` data (sizes below), high target, 10 episodes per iteration, mean ± s.e. over seeds; "
+        "**max** over iterations of the seed mean (its step) and the **last** iteration. Seed 000: D4RL `-v2` "
+        "data (1M medium / 200k-400k medium-replay steps), max over iterations of its 3-seed mean, no s.e.",
+        "",
+        "| Dataset | Env | Ours: data max / mean | Seed: data max / mean | S4DM max | S4DM last | DT max | DT last "
+        "| BC max | BC last | Seeds | Seed S4DM | Seed DT | Seed BC |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    norm = [
+        "",
+        "### Normalised scores (seed 000 Table 2 layout)",
+        "",
+        "D4RL-normalised (primary; D4RL's random/expert returns), last iteration, and seed-expert-normalised "
+        "(seed 000's Table 4 experts; the seed's own %), max over iterations.",
+        "",
+        "| Dataset | Env | S4DM D4RL last | DT D4RL last | BC D4RL last | S4DM %expert max | DT %expert max "
+        "| BC %expert max | Seed S4DM % | Seed DT % | Seed BC % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for dataset in MUJOCO:
+        models = {m: groups.get((dataset, m), []) for m in MODELS}
+        if not any(models.values()):
+            continue
+        any_row = next(r for rs in models.values() for r in rs)
+        env, data, seed = any_row["env_id"], any_row["data"], SEED000[dataset]
+        cells, ncells, pcells, seeds = [], [], [], []
+        for m in MODELS:
+            points = curve(models[m])
+            cells += list(_cell(points))
+            ncells.append(_cell(points, lambda x, e=env: normalized_score(e, x))[1])
+            pcells.append(_cell(points, lambda x, e=env: seed_normalized_score(e, x))[0])
+            seeds.append(str(len(models[m])))
+        lines.append(
+            f"| {dataset.split('-', 1)[1]} | {env} | {data['return_max']:.0f} / {data['return_mean']:.0f} "
+            f"({data['episodes']} ep, {data['steps'] // 1000}k steps) | {seed['data_max']:.0f} / {seed['data_mean']:.0f} | "
+            + " | ".join(cells) + f" | {'/'.join(seeds)} | {seed['s4dm']:.0f} | {seed['dt']:.0f} | {seed['bc']:.0f} |"
+        )
+        norm.append(
+            f"| {dataset.split('-', 1)[1]} | {env} | " + " | ".join(ncells + pcells)
+            + f" | {seed['pct']['s4dm']} | {seed['pct']['dt']} | {seed['pct']['bc']} |"
+        )
+        _plot(models, out / f"returns_{dataset}.png", f"{env} {dataset.split('-', 1)[1]}: return (high target)",
+              "episode return (mean ± s.e. over seeds)", data["return_mean"])  # fmt: skip
+    figures = ["", "Return against iteration, one PNG per dataset (band: ± s.e. over seeds; dotted: data mean):", ""]
+    figures += [f"![{d}](returns_{d}.png)" for d in MUJOCO if (out / f"returns_{d}.png").is_file()]
+    return lines + norm + figures + [""]
+
+
+def fetch_section(rows: list[dict], out: Path) -> list[str]:
+    groups = _group(rows, "fetch")
+    if not groups:
+        return []
+    lines = [
+        "## Fetch (seed 001 Table 2 layout)",
+        "",
+        "Success within 0.05 of the goal at some step before 50 / 100 steps over 100 trials, at the best "
+        "evaluation (by 50-step success) and the last; mean over seeds. Seed 001: its DT, best epoch.",
+        "",
+        "| Task | Data | Model | Seeds | 50 steps best | 50 steps last | 100 steps best | 100 steps last | "
+        "Average return last | Data mean return | Seed 001 DT 50 / 100 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for dataset in FETCH:
+        task, kind = dataset[len("fetch"):].split("-", 1)
+        for m in MODELS:
+            rs = groups.get((dataset, m), [])
+            if not rs:
+                continue
+            s50, s100 = curve(rs, value=success_within(50)), curve(rs, value=success_within(100))
+            ret = curve(rs)
+            b50, l50 = _cell(s50, digits=0, pct=True)
+            b100, l100 = _cell(s100, digits=0, pct=True)
+            seed = SEED001_SUCCESS[task][kind]
+            seed_cell = f"{'—' if seed[0] is None else seed[0]}% / {seed[1]}%" if m == "dt" else ""
+            lines.append(
+                f"| {task} | {kind} | {m.upper() if m != 's4dm' else 'S4DM'} | {len(rs)} | {b50} | {l50} | {b100} | "
+                f"{l100} | {_cell(ret, digits=2)[1]} | {rs[0]['data']['return_mean']:.2f} | {seed_cell} |"
+            )
+        models = {m: groups.get((dataset, m), []) for m in MODELS}
+        if any(models.values()):
+            _plot(models, out / f"success_{dataset}.png", f"{dataset}: success within 50 steps",
+                  "success rate (mean ± s.e. over seeds)", None, value=success_within(50))  # fmt: skip
+    figures = ["", "Success (50 steps) against evaluation, one PNG per task and dataset:", ""]
+    figures += [f"![{d}](success_{d}.png)" for d in FETCH if (out / f"success_{d}.png").is_file()]
+    return lines + figures + [""]
+
+
+def lr_section(rows: list[dict]) -> list[str]:
+    searched = [r for r in rows if r["suite"] == "lr"]
+    if not searched:
+        return []
+    chosen = learning_rates(rows)
+    lines = [
+        f"## Learning-rate search ({LR_DATASET}, seed 0)",
+        "",
+        "Last-iteration return at the high target (10 episodes); each model's best goes to the sweep.",
+        "",
+        "| Model | " + " | ".join(f"lr {lr:g}" for lr in LR_GRID) + " | chosen |",
+        "|---|" + "---|" * (len(LR_GRID) + 1),
+    ]
+    for m in MODELS:
+        by_lr = {r["learning_rate"]: last_return(r) for r in searched if r["model"] == m}
+        if by_lr:
+            cells = [f"{by_lr[lr]:.0f}" if lr in by_lr else "—" for lr in LR_GRID]
+            lines.append(f"| {m} | " + " | ".join(cells) + f" | {chosen[m]:g} |")
+    return lines + [""]
+
+
+def checks_section(rows: list[dict]) -> list[str]:
+    if not rows:
+        return []
+    bad = [r["name"] for r in rows if not r["fresh_check"]["equal"]]
+    return [
+        "## Two ways",
+        "",
+        f"Each run's final checkpoint was evaluated again in a fresh process with the same episode seeds: "
+        f"{len(rows) - len(bad)} of {len(rows)} runs agree with the in-training evaluation episode for episode"
+        + (f"; they differ in {', '.join(bad)}." if bad else "."),
+        "",
+    ]
+
+
+def _plot(models: dict[str, list[dict]], png: Path, title: str, ylabel: str, hline: float | None, value=None) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for m, rs in models.items():
+        points = curve(rs, value=value) if rs else []
+        if not points:
+            continue
+        steps = [p[0] for p in points]
+        mean = np.array([p[1] for p in points])
+        se = np.nan_to_num(np.array([p[2] for p in points]))
+        (line,) = ax.plot(steps, mean, marker="o", label=f"{m.upper() if m != 's4dm' else 'S4DM'} ({len(rs)} seeds)")
+        ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.2)
+    if hline is not None:
+        ax.axhline(hline, color="grey", linestyle=":", label="data mean")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def report(out: Path) -> Path:
+    """results/quality/README.md (plan, tables, checks) and the PNGs, from results.jsonl alone."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    rows = read_rows(out / "results.jsonl")
+    plan_md = out / "PLAN.md"
+    lines = ["# Decision quality: seed 000 Table 1 and seed 001 Table 2, rebuilt", ""]
+    if plan_md.is_file():
+        lines += [plan_md.read_text(encoding="utf-8").strip(), ""]
+    lines += [f"{len(rows)} runs in `results.jsonl`; every cell below is recomputed from it by "
+              "`python benchmarks/quality.py --report-only`.", ""]  # fmt: skip
+    for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out), checks_section(rows)):
+        lines += section
+    path = out / "README.md"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--suite", choices=tuple(SUITES), default="mujoco")
+    p.add_argument("--datasets", nargs="+", help="subset of the suite's datasets")
+    p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS))
+    p.add_argument("--seeds", nargs="+", type=int)
+    p.add_argument("--learning-rates", nargs="+", type=float, help="override the searched / default rates")
+    p.add_argument("--max-steps", type=int)
+    p.add_argument("--eval-every", type=int)
+    p.add_argument("--eval-episodes", type=int)
+    p.add_argument("--size", type=int, help="episodes per dataset (default: EPISODES)")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--train-args", help="more examples/train.py arguments for every run (one string)")
+    p.add_argument("--out", type=Path, default=OUT)
+    p.add_argument("--dry-run", action="store_true", help="list the runs still to do")
+    p.add_argument("--report-only", action="store_true")
+    args = p.parse_args(argv)
+    for name in args.datasets or ():
+        if name not in SUITES[args.suite][0] and name not in EPISODES:
+            p.error(f"--datasets {name}: not a dataset of any suite; choose from {', '.join(EPISODES)}")
+    if args.jobs < 1:
+        p.error("--jobs must be >= 1")
+    if args.report_only:
+        print(report(args.out))
+        return 0
+    sweep(args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
