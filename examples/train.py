@@ -62,7 +62,9 @@ class ModelArguments:
     d_state: int | None = field(
         default=None, metadata={"help": "S4DM: SSM state size N (default 64; seed 000 grid 128, 256; preset 256)"}
     )
-    mode: str | None = field(default=None, metadata={"help": "S4DM: dplr (S4, HiPPO-LegS) | diag (S4D)"})
+    mode: str | None = field(
+        default=None, metadata={"help": "S4DM: diag (S4D; the default) | dplr (S4, HiPPO-LegS; --seed_preset)"}
+    )
     init: str | None = field(default=None, metadata={"help": "S4DM: A init; legs, or lin | inv for diag"})
     token_layout: str = field(default="interleaved", metadata={"help": "S4DM: interleaved (R, s, a) | fused"})
     dt_min: float | None = field(
@@ -95,6 +97,11 @@ class ModelArguments:
         },
     )
 
+
+# The main job's S4DM is S4D (diagonal, zero-order hold, LegS init): on 200 hopper-medium episodes and 2000
+# steps at lr 1e-3 it reached 1258 (data mean 1198) where dplr (S4 proper) reached 461 (results/quality).
+# --mode dplr or --seed_preset give S4 proper.
+DEFAULT_S4DM_MODE = "diag"
 
 # ModelArguments fields that are config attributes of the same name: with --init_from they come from the
 # checkpoint, and a command-line value that differs from it is an error. The initialisation settings (--init,
@@ -129,7 +136,7 @@ class DataArguments:
         default=0.05, metadata={"help": "fraction of episodes held out for eval loss"}
     )
     default_dataset_episodes: int = field(
-        default=40, metadata={"help": "size of the embedded default dataset"}
+        default=200, metadata={"help": "size of the embedded default dataset (hopper-medium episodes)"}
     )
     trace_segments: str | None = field(
         default=None, metadata={"help": "append each rank's (episode, start) here"}
@@ -156,17 +163,17 @@ class OfflineRLTrainingArguments(TrainingArguments):
     output_dir: str | None = field(default="runs/s4dm-hopper")
     per_device_train_batch_size: int = field(default=64)
     per_device_eval_batch_size: int = field(default=64)
-    learning_rate: float = field(default=1e-4)
+    learning_rate: float = field(default=1e-3)
     weight_decay: float = field(default=1e-4)
     max_grad_norm: float = field(default=0.25)
     warmup_steps: float = field(default=0.1)  # a fraction of max_steps; DT reference: 10k of 100k steps
     lr_scheduler_type: str = field(default="linear")
-    max_steps: int = field(default=1500)
+    max_steps: int = field(default=2000)
     logging_steps: float = field(default=50)
     eval_strategy: str = field(default="steps")
-    eval_steps: float = field(default=500)
+    eval_steps: float = field(default=1000)
     save_strategy: str = field(default="steps")
-    save_steps: float = field(default=500)
+    save_steps: float = field(default=1000)
     save_total_limit: int | None = field(default=2)
     remove_unused_columns: bool = field(default=False)  # the collator reads {"episode", "start"} rows
     overwrite_output_dir: bool = field(
@@ -255,6 +262,8 @@ def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep
         for name in ("hidden_size", "n_layer", "d_state", "mode", "init", "dropout", "dt_min"):
             if getattr(model_args, name) is not None:  # else the config's (or the preset's) default
                 kwargs[name] = getattr(model_args, name)
+        if not model_args.seed_preset:
+            kwargs.setdefault("mode", DEFAULT_S4DM_MODE)
         config = (
             S4DecisionConfig.seed_preset(**kwargs) if model_args.seed_preset else S4DecisionConfig(**kwargs)
         )
@@ -515,11 +524,15 @@ def main(argv: list[str] | None = None) -> dict:
             "return_sem": metrics.get("eval_return_sem"),
             "normalized_score": metrics.get("eval_normalized_score"),
             "success_rate": metrics.get("eval_success_rate"),
+            "data_return_mean": summary.return_mean,
+            "data_return_max": summary.return_max,
         }
         print(
             f"\nCheckpoint: {final['checkpoint']}  (AutoModel.from_pretrained loads it)\n"
             f"{spec.env_id}, target {targets[0]:g}: return {_fmt(final['return_mean'])} ± {_fmt(final['return_sem'])}"
-            f" (s.e.), D4RL-normalised score {_fmt(final['normalized_score'])}"
+            f" (s.e.), D4RL-normalised score {_fmt(final['normalized_score'])}\n"
+            f"the data it learned from ({summary.n_episodes} episodes): mean return {_fmt(summary.return_mean)}, "
+            f"max {_fmt(summary.return_max)}"
         )
         return final
     return {}

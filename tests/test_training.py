@@ -319,3 +319,24 @@ def test_seed_preset_is_the_seed_model_and_given_flags_override_it():
     assert (config("--seed_preset", "true", "--n_layer", "4").n_layer, preset.hidden_size) == (4, 128)
     plain = config()
     assert (plain.d_state, plain.n_layer) == (hf_s4dm.S4DecisionConfig().d_state, hf_s4dm.S4DecisionConfig().n_layer)
+
+
+def test_main_job_small_version(tmp_path, monkeypatch, capsys):
+    """The main job as `accelerate launch examples/train.py` runs it (embedded hopper-medium default, S4D), at a
+    tiny size: it collects its data, trains, evaluates, and prints its return beside the data's mean return."""
+    import minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    out = tmp_path / "main"
+    final = main([
+        "--default_dataset_episodes", "3", "--max_steps", "4", "--eval_steps", "4", "--save_steps", "4",
+        "--hidden_size", "16", "--n_layer", "1", "--d_state", "8", "--eval_episodes", "2",
+        "--output_dir", str(out), "--disable_tqdm", "true",
+    ])  # fmt: skip
+    (dataset_id,) = minari.list_local_datasets()
+    data = minari.load_dataset(dataset_id)
+    mean = float(np.mean([ep.rewards.sum() for ep in data.iterate_episodes()]))
+    assert final["data_return_mean"] == pytest.approx(mean) and final["env_id"] == "Hopper-v5"
+    assert AutoModel.from_pretrained(out).config.mode == "diag"
+    printed = capsys.readouterr().out
+    assert f"return {final['return_mean']:.1f} ± " in printed and f"mean return {mean:.1f}" in printed
