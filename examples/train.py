@@ -19,7 +19,8 @@ import logging
 import math
 import os
 import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
 
 import torch
 import transformers
@@ -34,7 +35,7 @@ from transformers import (
 from transformers.trainer_utils import get_last_checkpoint
 
 import hf_s4dm  # noqa: F401  (registers the Auto classes)
-from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfig, S4DecisionModel
+from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfig, S4DecisionModel, hp_search
 from hf_s4dm.data import DecisionTrajectoryCollator, get_metadata, load_episodes, summarize
 from hf_s4dm.envs.specs import get_spec
 from hf_s4dm.hub import push_checkpoint, write_model_card
@@ -186,8 +187,27 @@ class OfflineRLTrainingArguments(TrainingArguments):
     use_cpu: bool = field(default=not (torch.cuda.is_available() or torch.backends.mps.is_available()))
 
 
+@dataclass
+class SearchArguments:
+    """Seed 000's Table 3 grid through `Trainer.hyperparameter_search` (hf_s4dm/hp_search.py)."""
+
+    hp_search: bool = field(
+        default=False,
+        metadata={"help": "grid search with optuna over --hp_space; objective: the last evaluation's score"},
+    )
+    hp_space: str | None = field(
+        default=None,
+        metadata={"help": 'JSON {"name": [values]}; default: seed 000\'s lr x d_state x n_layer grid'},
+    )
+    hp_storage: str | None = field(
+        default=None, metadata={"help": "optuna storage URL (default: sqlite in output_dir; reruns resume)"}
+    )
+
+
 def parse_args(argv: list[str] | None = None):
-    parser = HfArgumentParser((ModelArguments, DataArguments, EvalArguments, OfflineRLTrainingArguments))
+    parser = HfArgumentParser(
+        (ModelArguments, DataArguments, EvalArguments, OfflineRLTrainingArguments, SearchArguments)
+    )
     if argv is None and len(sys.argv) == 2 and sys.argv[1].endswith(".json"):
         return parser.parse_json_file(json_file=os.path.abspath(sys.argv[1]))
     return parser.parse_args_into_dataclasses(args=argv)
@@ -311,7 +331,8 @@ class TracingCollator:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    model_args, data_args, eval_args, training_args = parse_args(argv)
+    model_args, data_args, eval_args, training_args, search_args = parse_args(argv)
+    space = hp_search.parse_space(search_args.hp_space) if search_args.hp_search else None
     logging.basicConfig(
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         level=logging.INFO,
@@ -415,28 +436,35 @@ def main(argv: list[str] | None = None) -> dict:
 
     # ---------------------------------------------------------------- model
     max_length = K or longest
-    if model_args.init_from:
-        defaults = {f.name: f.default for f in fields(ModelArguments)}
-        asked = {n: getattr(model_args, n) for n in ARCHITECTURE_FIELDS if getattr(model_args, n) != defaults[n]}
-        model = warm_start_model(
-            model_args.init_from,
-            model_args.model_type,
-            max_ep_len=max_ep_len,
-            max_length=max_length,
-            dropout=model_args.dropout,
-            architecture=asked,
-            time_scale=model_args.init_time_scale,
-        )
-        logger.info("initialised from %s (architecture, weights, state normalisation)", model_args.init_from)
-    else:
-        model = build_model(model_args, state_dim, act_dim, max_ep_len, max_length)
-    collator.write_to_config(model.config)
     targets = (
         [float(x) for x in eval_args.eval_target_returns.split(",")]
         if eval_args.eval_target_returns
         else list(spec.target_returns)
     )
-    model.config.target_returns = targets
+
+    def new_model(overrides: dict | None = None):
+        """A fresh model (or the warm start) with the run's statistics and targets; `overrides` = a search trial's
+        model fields."""
+        if model_args.init_from:
+            defaults = {f.name: f.default for f in fields(ModelArguments)}
+            asked = {n: getattr(model_args, n) for n in ARCHITECTURE_FIELDS if getattr(model_args, n) != defaults[n]}
+            m = warm_start_model(
+                model_args.init_from,
+                model_args.model_type,
+                max_ep_len=max_ep_len,
+                max_length=max_length,
+                dropout=model_args.dropout,
+                architecture=asked,
+                time_scale=model_args.init_time_scale,
+            )
+            logger.info("initialised from %s (architecture, weights, state normalisation)", model_args.init_from)
+        else:
+            m = build_model(replace(model_args, **(overrides or {})), state_dim, act_dim, max_ep_len, max_length)
+        collator.write_to_config(m.config)
+        m.config.target_returns = targets
+        return m
+
+    model = new_model()
     n_params = sum(p.numel() for p in model.parameters())
     logger.info(
         "%s: %s parameters, context %s steps", type(model).__name__, f"{n_params:,}", K or "whole episode"
@@ -468,8 +496,12 @@ def main(argv: list[str] | None = None) -> dict:
     if push_repo:
         validate_repo_id(push_repo)  # a bad id stops here, not after training
     training_args.push_to_hub = False
+    # A search builds a fresh model per trial (its model fields from the trial); a plain run trains `model`.
+    model_or_init = (
+        {"model_init": lambda trial: new_model(hp_search.model_overrides(trial))} if space else {"model": model}
+    )
     trainer = DecisionTrainer(
-        model=model,
+        **model_or_init,
         args=training_args,
         train_dataset=train_dataset,
         eval_dataset=eval_dataset,
@@ -478,6 +510,9 @@ def main(argv: list[str] | None = None) -> dict:
         rollout_kwargs=rollout_kwargs,
         eval_data_collator=val,
     )
+
+    if space:
+        return run_search(trainer, space, training_args.output_dir, search_args.hp_storage)
 
     # ---------------------------------------------------------------- train
     checkpoint = training_args.resume_from_checkpoint
@@ -536,6 +571,27 @@ def main(argv: list[str] | None = None) -> dict:
         )
         return final
     return {}
+
+
+def run_search(trainer: DecisionTrainer, space: dict, output_dir: str, storage: str | None) -> dict:
+    """`Trainer.hyperparameter_search` over the grid `space` (the points not finished yet), then the table."""
+    kwargs = hp_search.study_kwargs(space, output_dir, storage)
+    todo = hp_search.remaining_trials(space, kwargs)
+    logger.info("grid search: %d of %d points to go (study %s)", todo, hp_search.grid_size(space), kwargs["storage"])
+    if todo:
+        trainer.hyperparameter_search(
+            hp_space=hp_search.hp_space_fn(space),
+            compute_objective=hp_search.objective,
+            n_trials=todo,
+            direction="maximize",
+            backend="optuna",
+            **kwargs,
+        )
+    if not trainer.is_world_process_zero():
+        return {}
+    table = hp_search.write_table(kwargs["storage"], Path(output_dir) / "hp_search.md")
+    print(table.read_text(encoding="utf-8"))
+    return {"hp_search": str(table), "storage": kwargs["storage"]}
 
 
 def _fmt(x) -> str:

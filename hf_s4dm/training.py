@@ -120,8 +120,12 @@ class DecisionTrainer(Trainer):
             return
         os.makedirs(self.args.output_dir, exist_ok=True)
         with open(os.path.join(self.args.output_dir, "rollouts.jsonl"), "a", encoding="utf-8") as f:
+            trial = getattr(getattr(self, "_trial", None), "number", None)  # a hyperparameter-search trial
             for rec in records:
-                f.write(json.dumps({"step": self.state.global_step, "epoch": self.state.epoch, **rec}) + "\n")
+                head = {"step": self.state.global_step, "epoch": self.state.epoch}
+                if trial is not None:
+                    head["trial"] = trial
+                f.write(json.dumps({**head, **rec}) + "\n")
 
 
 class JsonLogCallback(TrainerCallback):

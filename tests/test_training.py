@@ -340,3 +340,34 @@ def test_main_job_small_version(tmp_path, monkeypatch, capsys):
     assert AutoModel.from_pretrained(out).config.mode == "diag"
     printed = capsys.readouterr().out
     assert f"return {final['return_mean']:.1f} ± " in printed and f"mean return {mean:.1f}" in printed
+
+
+def test_grid_search_through_the_trainer_resumes_and_tabulates(minari_dir, tmp_path):
+    """`--hp_search` runs every point of the grid through `Trainer.hyperparameter_search` (optuna), each trial a
+    fresh model with its own d_state; the table's Last column is each trial's last normalised score from its
+    own rollouts; a rerun finds nothing left to do."""
+    import optuna
+
+    from hf_s4dm.envs.specs import normalized_score
+
+    out = tmp_path / "grid"
+    argv = base_args(out, "s4dm", 4) + [
+        "--eval_steps", "2", "--save_strategy", "no", "--hp_search", "true",
+        "--hp_space", '{"learning_rate": [1e-3, 1e-2], "d_state": [8, 16]}',
+    ]  # fmt: skip
+    final = main(argv)
+    study = optuna.load_study(study_name="hf_s4dm-grid", storage=final["storage"])
+    trials = [t for t in study.get_trials() if t.state.is_finished()]
+    assert sorted((t.params["learning_rate"], t.params["d_state"]) for t in trials) == [
+        (1e-3, 8), (1e-3, 16), (1e-2, 8), (1e-2, 16)
+    ]  # fmt: skip
+    rows = [json.loads(x) for x in (out / "rollouts.jsonl").read_text().splitlines()]
+    table = (out / "hp_search.md").read_text()
+    for t in trials:  # the objective is the trial's own last high-target evaluation, D4RL-normalised
+        (last,) = [r for r in rows if r.get("trial") == t.number and r["step"] == 4 and r["target_return"] == 3600]
+        mean = np.mean([e["episode_return"] for e in last["episodes"]])
+        assert t.value == pytest.approx(normalized_score("Hopper-v5", mean))
+        assert f"| {t.value:.1f} |" in table
+    assert final["hp_search"].endswith("hp_search.md")
+    again = main(argv)
+    assert len([t for t in optuna.load_study(study_name="hf_s4dm-grid", storage=again["storage"]).get_trials()]) == 4

@@ -1,0 +1,143 @@
+"""Seed 000's Table 3 grid through `Trainer.hyperparameter_search` (optuna backend, grid sampler).
+
+`examples/train.py --hp_search` passes the Trainer a `model_init` and these pieces: the search space (a JSON
+object of lists, default seed 000's grid: learning rate x d_state x n_layer), the objective (the last
+evaluation's normalised score, as the Trainer reports it after every evaluation) and an optuna study in a
+SQLite file in the output folder. The study is resumable: a second invocation with the same space runs only
+the grid points not finished yet (one killed mid-run is retried once every other point has started).
+Intermediate values (one per evaluation) give the table's *Max* column, the final value its *Last iteration*.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+# Seed 000, section 5.1 / Table 3 (Walker2d medium-replay).
+SEED000_GRID: dict[str, list] = {
+    "learning_rate": [1e-5, 3.1e-4, 6.1e-4, 9.1e-4],
+    "d_state": [128, 256],
+    "n_layer": [4, 8, 16],
+}
+SEED000_BEST = {"learning_rate": 6.1e-4, "d_state": 256, "n_layer": 16}
+# What a trial may set: TrainingArguments fields the Trainer sets itself, and model fields model_init reads.
+TRAINING_KEYS = ("learning_rate", "weight_decay", "warmup_steps", "per_device_train_batch_size")
+MODEL_KEYS = ("d_state", "n_layer", "hidden_size", "dropout", "mode")
+STUDY_FILE = "hp_search.db"
+
+
+def parse_space(text: str | None) -> dict[str, list]:
+    """A search space from JSON ({"name": [values, ...]}), or seed 000's grid when `text` is None."""
+    if text is None:
+        return {k: list(v) for k, v in SEED000_GRID.items()}
+    try:
+        space = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--hp_space is not valid JSON ({exc.msg}): {text!r}") from exc
+    if not isinstance(space, dict) or not space:
+        raise ValueError(f"--hp_space must be a JSON object of lists, e.g. {json.dumps(SEED000_GRID)}")
+    for key, values in space.items():
+        if key not in TRAINING_KEYS + MODEL_KEYS:
+            raise ValueError(
+                f"--hp_space: {key!r} cannot be searched; choose from {', '.join(TRAINING_KEYS + MODEL_KEYS)}"
+            )
+        if not isinstance(values, list) or not values:
+            raise ValueError(f"--hp_space: {key!r} needs a non-empty list of values, got {values!r}")
+    return space
+
+
+def grid_size(space: dict[str, list]) -> int:
+    return math.prod(len(v) for v in space.values())
+
+
+def hp_space_fn(space: dict[str, list]):
+    """The Trainer's `hp_space`: one categorical per key (the grid sampler enumerates them)."""
+
+    def hp_space(trial) -> dict[str, Any]:
+        return {k: trial.suggest_categorical(k, v) for k, v in space.items()}
+
+    return hp_space
+
+
+def model_overrides(trial) -> dict[str, Any]:
+    """The model fields of a trial's parameters (None for the Trainer's first, trial-less `model_init`)."""
+    params = getattr(trial, "params", None) or {}
+    return {k: v for k, v in params.items() if k in MODEL_KEYS}
+
+
+def objective(metrics: dict[str, float]) -> float:
+    """The last evaluation's normalised score (MuJoCo), else its success rate (Fetch), else its mean return."""
+    for key in ("eval_normalized_score", "eval_success_rate", "eval_return_mean"):
+        if key in metrics and metrics[key] is not None and math.isfinite(metrics[key]):
+            return float(metrics[key])
+    raise ValueError(
+        "hyperparameter search: the evaluation reported no eval_normalized_score / eval_success_rate / "
+        "eval_return_mean; run with --eval_episodes > 0 and an --eval_steps schedule"
+    )
+
+
+def study_kwargs(space: dict[str, list], output_dir: str | Path, storage: str | None) -> dict[str, Any]:
+    """optuna.create_study arguments: a grid sampler over `space`, a persistent study that a rerun resumes."""
+    import optuna
+
+    Path(output_dir).mkdir(parents=True, exist_ok=True)
+    return {
+        "sampler": optuna.samplers.GridSampler(space, seed=0),
+        "storage": storage or f"sqlite:///{Path(output_dir).resolve() / STUDY_FILE}",
+        "study_name": "hf_s4dm-grid",
+        "load_if_exists": True,
+    }
+
+
+def remaining_trials(space: dict[str, list], kwargs: dict[str, Any]) -> int:
+    """Grid points of `space` not finished in the stored study yet."""
+    import optuna
+
+    try:
+        study = optuna.load_study(study_name=kwargs["study_name"], storage=kwargs["storage"])
+    except KeyError:  # no such study yet
+        return grid_size(space)
+    done = {
+        tuple(sorted(t.params.items()))
+        for t in study.get_trials(deepcopy=False)
+        if t.state.is_finished() and set(t.params) == set(space)
+    }
+    return grid_size(space) - len(done)
+
+
+def write_table(storage: str, out_md: str | Path, study_name: str = "hf_s4dm-grid") -> Path:
+    """Every finished trial: its parameters, the Max over evaluations and the Last evaluation's objective, beside
+    seed 000's best point. Returns the markdown path (a JSON twin is written beside it)."""
+    import optuna
+
+    study = optuna.load_study(study_name=study_name, storage=storage)
+    trials = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+    keys = sorted({k for t in trials for k in t.params})
+    rows = []
+    for t in trials:
+        inter = t.intermediate_values
+        rows.append({
+            "trial": t.number, **t.params, "max": max(inter.values()) if inter else t.value,
+            "max_step": max(inter, key=inter.get) if inter else None, "last": t.value,
+            "minutes": round((t.datetime_complete - t.datetime_start).total_seconds() / 60, 1),
+        })  # fmt: skip
+    rows.sort(key=lambda r: tuple(r[k] for k in keys))
+    lines = [
+        "| " + " | ".join(keys) + " | Max (step) | Last iteration | minutes |",
+        "|" + "---|" * (len(keys) + 3),
+    ]
+    for r in rows:
+        mark = " **(seed 000's best)**" if all(r.get(k) == v for k, v in SEED000_BEST.items()) else ""
+        lines.append(
+            "| " + " | ".join(f"{r[k]:g}" if isinstance(r[k], float) else str(r[k]) for k in keys)
+            + f" | {r['max']:.1f} ({r['max_step']}) | {r['last']:.1f}{mark} | {r['minutes']} |"
+        )
+    if rows:
+        best = max(rows, key=lambda r: r["last"])
+        lines += ["", "Best by last iteration: " + ", ".join(f"{k} = {best[k]}" for k in keys) + f" ({best['last']:.1f})."]
+    out = Path(out_md)
+    out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    out.with_suffix(".json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
+    return out
