@@ -45,6 +45,7 @@ class BehaviorCloningModel(RemoteCodeMixin, PreTrainedModel):
     config_class = BehaviorCloningConfig
     base_model_prefix = "behavior_cloning"
     main_input_name = "states"
+    accepts_loss_kwargs = False  # the loss is the Trainer's (training.action_loss); see S4DecisionModel
 
     def __init__(self, config: BehaviorCloningConfig):
         super().__init__(config)
@@ -107,7 +108,9 @@ class BehaviorCloningModel(RemoteCodeMixin, PreTrainedModel):
         hidden = self.mlp(window)  # (B, L, hidden)
         action_preds = self.predict_action(hidden)  # (B, L, act_dim)
         if not return_dict:
-            return (action_preds, hidden)
+            # DecisionTransformerModel's and S4DecisionModel's order, so outputs[1] is action_preds for all
+            # three; BC predicts neither states nor returns, hence the None placeholders.
+            return (None, action_preds, None) + (((hidden,),) if output_hidden_states else ()) + (hidden,)
         return BehaviorCloningOutput(
             action_preds=action_preds,
             hidden_states=(hidden,) if output_hidden_states else None,

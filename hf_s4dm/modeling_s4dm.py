@@ -55,6 +55,9 @@ class S4DecisionPreTrainedModel(RemoteCodeMixin, PreTrainedModel):
     base_model_prefix = "s4_decision"
     main_input_name = "states"
     supports_gradient_checkpointing = False
+    # The loss is the Trainer's masked action MSE (training.action_loss), not the model's: without this, the
+    # Trainer counts (and under DDP gathers) `num_items_in_batch` every step for a forward that ignores it.
+    accepts_loss_kwargs = False
 
     def _init_weights(self, module: nn.Module) -> None:
         # GPT-2 style for the embeddings and heads (as DecisionTransformerModel); the SSM parameters are

@@ -195,6 +195,45 @@ def test_matches_decision_transformer_interface():
     assert o_s4.action_preds.abs().max() <= 1.0  # action_tanh
 
 
+def three_models():
+    """S4DM, transformers' DT and BC of the same sizes."""
+    torch.manual_seed(0)
+    dt = DecisionTransformerModel(
+        DecisionTransformerConfig(state_dim=5, act_dim=2, hidden_size=16, n_layer=1, n_head=1)
+    )
+    bc = hf_s4dm.BehaviorCloningModel(hf_s4dm.BehaviorCloningConfig(state_dim=5, act_dim=2, hidden_size=16))
+    return {"s4dm": small_model(), "dt": dt.eval(), "bc": bc.eval()}
+
+
+def test_tuple_outputs_share_one_order():
+    """return_dict=False: (state_preds, action_preds, return_preds, ...) for all three models, so outputs[1] is
+    the action prediction whichever model it is (BC, which predicts neither states nor returns, gives None)."""
+    batch = random_batch(small_model(), B=2, L=6)
+    for name, model in three_models().items():
+        with torch.no_grad():
+            named, plain = model(**batch), model(**batch, return_dict=False)
+        assert torch.equal(plain[1], named.action_preds), name
+        for i, field in ((0, "state_preds"), (2, "return_preds")):
+            assert (plain[i] is None and getattr(named, field) is None) or torch.equal(plain[i], getattr(named, field))
+
+
+def test_the_trainer_does_not_count_items_for_a_loss_the_models_do_not_compute(tmp_path):
+    """The loss is DecisionTrainer's action MSE: no model takes num_items_in_batch, so the Trainer must not count
+    (nor, under DDP, gather) it for every batch."""
+    from transformers import TrainingArguments
+
+    from hf_s4dm.training import DecisionTrainer
+
+    batch = random_batch(small_model(), B=2, L=6) | {"labels": torch.zeros(2, 6, 2)}
+    for name, model in three_models().items():
+        args = TrainingArguments(output_dir=str(tmp_path / name), report_to="none", use_cpu=True)
+        trainer = DecisionTrainer(model=model, args=args)
+        _, num_items = trainer.get_batch_samples(iter([batch]), 1, torch.device("cpu"))
+        assert num_items is None, name
+    assert hf_s4dm.S4DecisionModel.accepts_loss_kwargs is False
+    assert hf_s4dm.BehaviorCloningModel.accepts_loss_kwargs is False
+
+
 def test_bad_inputs_say_what_is_wrong():
     model = small_model()
     batch = random_batch(model, B=2, L=6)
