@@ -22,9 +22,9 @@ import sys
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+import datasets
 import torch
 import transformers
-from huggingface_hub.utils import validate_repo_id
 from transformers import (
     DecisionTransformerConfig,
     DecisionTransformerModel,
@@ -38,7 +38,7 @@ import hf_s4dm  # noqa: F401  (registers the Auto classes)
 from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfig, S4DecisionModel, hp_search
 from hf_s4dm.data import DecisionTrajectoryCollator, get_metadata, load_episodes, summarize
 from hf_s4dm.envs.specs import get_spec
-from hf_s4dm.hub import push_checkpoint, write_model_card
+from hf_s4dm.hub import check_push_access
 from hf_s4dm.training import DecisionTrainer, JsonLogCallback, load_warm_start_config, warm_start_model
 
 logger = logging.getLogger("hf_s4dm.train")
@@ -330,16 +330,35 @@ class TracingCollator:
         return self.collator(rows)
 
 
+def setup_logging(training_args: TrainingArguments) -> None:
+    """As transformers' example scripts: INFO on the main process, WARNING on the others, unless --log_level /
+    --log_level_replica say otherwise; for this script, hf_s4dm, transformers and datasets alike."""
+    logging.basicConfig(
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        datefmt="%m/%d/%Y %H:%M:%S",
+        handlers=[logging.StreamHandler(sys.stdout)],
+    )
+    if training_args.should_log:
+        transformers.utils.logging.set_verbosity_info()  # log_level's default, "passive", keeps this
+    log_level = training_args.get_process_log_level()
+    logging.getLogger("hf_s4dm").setLevel(log_level)
+    datasets.utils.logging.set_verbosity(log_level)
+    transformers.utils.logging.set_verbosity(log_level)
+    transformers.utils.logging.enable_default_handler()
+    transformers.utils.logging.enable_explicit_format()
+
+
 def main(argv: list[str] | None = None) -> dict:
     model_args, data_args, eval_args, training_args, search_args = parse_args(argv)
     space = hp_search.parse_space(search_args.hp_space) if search_args.hp_search else None
-    logging.basicConfig(
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        level=logging.INFO,
-        handlers=[logging.StreamHandler(sys.stdout)],
-    )
-    transformers.utils.logging.set_verbosity_warning()
+    setup_logging(training_args)
     check_arguments(model_args, data_args, eval_args)
+    if training_args.push_to_hub:
+        # offline mode, the repo id and the token, before any data is read: a push that cannot work fails now,
+        # not after training
+        training_args.hub_model_id = check_push_access(
+            training_args.hub_model_id, training_args.output_dir, token=training_args.hub_token
+        )
     init_config = (
         load_warm_start_config(model_args.init_from, model_args.model_type) if model_args.init_from else None
     )
@@ -431,8 +450,8 @@ def main(argv: list[str] | None = None) -> dict:
         eval_dataset = val.segments(max(training_args.per_device_eval_batch_size * 4, 64), seed=1)
     else:
         val = None
-    if eval_dataset is None and training_args.eval_strategy != "no":
-        logger.warning("no held-out episodes: evaluation reports rollouts only")
+    if eval_dataset is None and training_args.eval_strategy != "no" and eval_args.eval_episodes > 0:
+        logger.info("no held-out episodes: each evaluation (every eval_steps) reports rollouts only")
 
     # ---------------------------------------------------------------- model
     max_length = K or longest
@@ -486,16 +505,10 @@ def main(argv: list[str] | None = None) -> dict:
     data_collator = collator
     if data_args.trace_segments:
         data_collator = TracingCollator(collator, data_args.trace_segments, training_args.process_index)
-    if eval_dataset is None:
-        training_args.eval_strategy = "no"
-    # The checkpoint goes to the hub once, at the end, with this project's model card (below); the Trainer's own
-    # push would upload on every save with a generic card, and needs the network as soon as it starts.
-    push_repo = training_args.hub_model_id if training_args.push_to_hub else None
-    if training_args.push_to_hub and not push_repo:
-        raise ValueError("--push_to_hub needs --hub_model_id OWNER/NAME")
-    if push_repo:
-        validate_repo_id(push_repo)  # a bad id stops here, not after training
-    training_args.push_to_hub = False
+    if eval_dataset is None and rollout_kwargs is None:
+        training_args.eval_strategy = "no"  # nothing to evaluate: no held-out set, no rollouts
+    # With --push_to_hub the Trainer's own hub path runs (--hub_strategy, --hub_private_repo, --hub_revision):
+    # DecisionTrainer.create_model_card renders the project's RL card for it.
     # A search builds a fresh model per trial (its model fields from the trial); a plain run trains `model`.
     model_or_init = (
         {"model_init": lambda trial: new_model(hp_search.model_overrides(trial))} if space else {"model": model}
@@ -509,6 +522,7 @@ def main(argv: list[str] | None = None) -> dict:
         callbacks=[JsonLogCallback()],
         rollout_kwargs=rollout_kwargs,
         eval_data_collator=val,
+        dataset_name=dataset_id,
     )
 
     if space:
@@ -525,8 +539,6 @@ def main(argv: list[str] | None = None) -> dict:
         if checkpoint:
             logger.info("resuming from %s (pass --overwrite_output_dir to start over)", checkpoint)
     result = trainer.train(resume_from_checkpoint=checkpoint)
-    trainer.save_model()  # config.json (with normalisation, scale, env id, targets) + model.safetensors
-    trainer.save_state()
     metrics = dict(result.metrics)
     last_eval = [h for h in trainer.state.log_history if "eval_return_mean" in h]
     if rollout_kwargs is not None and (
@@ -537,20 +549,20 @@ def main(argv: list[str] | None = None) -> dict:
         metrics.update({k: v for k, v in last_eval[-1].items() if k.startswith("eval_")})
     trainer.log_metrics("final", metrics)
     trainer.save_metrics("final", metrics)
+    trainer.save_state()
     if trainer.is_world_process_zero():
         with open(os.path.join(training_args.output_dir, "training_args.json"), "w", encoding="utf-8") as f:
             json.dump(training_args.to_dict(), f, indent=2, default=str)
-        card = write_model_card(training_args.output_dir, dataset_id=dataset_id)
-        logger.info("model card: %s", card)
-        if push_repo:
-            url = push_checkpoint(
-                training_args.output_dir,
-                push_repo,
-                token=training_args.hub_token,
-                private=bool(training_args.hub_private_repo),
-                dataset_id=dataset_id,
-            )
-            logger.info("pushed to %s", url)
+    # config.json (with normalisation, scale, env id, targets) + model.safetensors, and the RL model card
+    if training_args.push_to_hub:
+        trainer.push_to_hub(commit_message="End of training")  # saves, renders the card, uploads output_dir
+    else:
+        trainer.save_model()
+        trainer.create_model_card()
+    if trainer.is_world_process_zero():
+        logger.info("model card: %s", os.path.join(training_args.output_dir, "README.md"))
+        if training_args.push_to_hub:
+            logger.info("pushed to https://huggingface.co/%s", trainer.hub_model_id)
         final = {
             "checkpoint": os.path.abspath(training_args.output_dir),
             "model_type": model_args.model_type,

@@ -224,7 +224,7 @@ def evaluate(
     context: str | int = "auto",
     max_episode_steps: int | None = None,
     reward_type: str | None = None,
-    progress: bool = True,
+    progress: bool | tqdm = True,
     num_threads: int | None = 1,
     env_fn: Callable[[], gym.Env] | None = None,
 ) -> EvaluationResult:
@@ -237,7 +237,9 @@ def evaluate(
     more than it saves, and the simulator runs on the main thread anyway. `env_fn` builds one copy of the
     environment (default: `make_env` of the spec with the horizon and reward type); each copy is wrapped in
     `FaultTolerantEnv`, so a copy that raises or goes non-finite ends only its own episode. Fetch success is
-    recorded at every step, so `max_episode_steps=100` gives success at both 50 and 100 steps.
+    recorded at every step, so `max_episode_steps=100` gives success at both 50 and 100 steps. `progress`
+    shows a bar over the environment steps; given a `tqdm` bar instead, the rollout advances that bar by its
+    horizon (so one bar can follow several rollouts) and leaves it open.
     """
     kind = model_kind(model)
     config = model.config
@@ -298,9 +300,13 @@ def evaluate(
         obs, _ = venv.reset(seed=[seed + i for i in range(n_episodes)])
         rtg = torch.full((n_episodes, 1), target_return / norm.scale, device=device)
         done = np.zeros(n_episodes, dtype=bool)
-        bar = tqdm(
-            total=horizon, desc=f"eval {kind} {spec.env_id}", unit="step", disable=not progress, leave=False
+        own_bar = not isinstance(progress, tqdm)
+        bar = (
+            tqdm(total=horizon, desc=f"eval {kind} {spec.env_id}", unit="step", disable=not progress, leave=False)
+            if own_bar
+            else progress
         )
+        steps_done = 0
         with torch.inference_mode():
             for t in range(horizon):
                 timesteps = torch.full((n_episodes,), min(t, max_ep_len - 1), dtype=torch.long, device=device)
@@ -322,9 +328,13 @@ def evaluate(
                 done |= terminated | truncated
                 rtg = rtg - torch.as_tensor(reward, dtype=torch.float32, device=device)[:, None] / norm.scale
                 bar.update(1)
+                steps_done += 1
                 if done.all():
                     break
-        bar.close()
+        if own_bar:
+            bar.close()
+        else:
+            bar.update(horizon - steps_done)  # episodes that ended early: the rest of this rollout's share
     finally:
         venv.close()
         model.train(was_training)

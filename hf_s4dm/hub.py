@@ -6,10 +6,17 @@ normalisation, return_scale and target_returns), `model.safetensors`, the model'
 `config.json` is required; the card says what is missing instead of failing.
 
 The card is `model_cards/offline_rl_model_card.md` rendered with `huggingface_hub.ModelCard.from_template`; its
-YAML header holds the metadata the hub's RL pages read: `library_name: transformers`, the tags, and a
-`model-index` whose results have task `reinforcement-learning`, dataset = the environment id, and the metric
-`mean_reward` as "mean +/- std" (the format the RL leaderboards parse), plus the D4RL `normalized_score`
-(MuJoCo) or the `success_rate` (Fetch).
+YAML header holds the metadata the hub's RL pages read, as huggingface_sb3, sample-factory and cleanrl write
+it: `library_name: transformers`, the tags (`reinforcement-learning`, `deep-reinforcement-learning`, the env
+id, ...), and a `model-index` with one result per environment: task `reinforcement-learning`, dataset = the
+environment id, metric `mean_reward` = "mean +/- std" (the format the RL leaderboards parse) at the primary
+(high) target return. The low target, the normalised scores and the success rates are in the card's body.
+
+Pushing: `DecisionTrainer.create_model_card` renders this card, so the Trainer's own hub path
+(`--push_to_hub`, `--hub_strategy`, `trainer.push_to_hub()`) uploads it. `push_checkpoint` is for what the
+Trainer cannot do: push a run folder that is already on disk (a finished run, or one re-evaluated later)
+without a Trainer, and without the Trainer's `training_args.bin` pickle. `check_push_access` checks, before
+training, that a push can work.
 """
 
 from __future__ import annotations
@@ -59,6 +66,9 @@ _MODELS: dict[str, dict[str, Any]] = {
         "S4DM and the Decision Transformer.",
     },
 }
+
+# Every card and every pushed model carries these (the hub's RL pages and leaderboards select on them).
+_RL_TAGS = ["reinforcement-learning", "deep-reinforcement-learning", "offline-rl", "hf_s4dm"]
 
 _FAMILY_TAGS = {
     "mujoco": ["mujoco", "gymnasium"],
@@ -302,20 +312,42 @@ def _is_hub_dataset(dataset_id: str) -> bool:
     return True
 
 
+def model_tags(config: Any) -> list[str]:
+    """The hub tags of a model of `config` (a config object or config.json's dict): the RL tags, the model's,
+    and, when the config names its env_id, the environment and its family."""
+    get = config.get if isinstance(config, dict) else lambda k, d=None: getattr(config, k, d)
+    model_type = get("model_type")
+    tags = list(_RL_TAGS)
+    env_id = get("env_id")
+    if env_id:
+        spec = get_spec(env_id)
+        tags.append(spec.env_id)
+    tags += _MODELS[model_type]["tags"] if model_type in _MODELS else []
+    if env_id:
+        tags += _FAMILY_TAGS[spec.family]
+    return list(dict.fromkeys(tags))
+
+
 def render_model_card(
     output_dir: str | Path,
     dataset_id: str | None = None,
     model_name: str | None = None,
     repo_id: str | None = None,
     license: str | None = None,
+    tags: list[str] | None = None,
+    trainer_state: dict[str, Any] | None = None,
+    training_args: dict[str, Any] | None = None,
 ) -> ModelCard:
     """The model card of the checkpoint in `output_dir`, rendered from model_cards/offline_rl_model_card.md.
 
     Writes the training-curves PNG (`training_curves.png`) into `output_dir` when `log.jsonl` has losses, and
     embeds it by relative path. `dataset_id` names the offline dataset (the folder does not record it);
     `model_name` names the model-index entry (default "<s4dm|dt|bc>-<env_id>"); `repo_id` is used in the
-    loading snippet (default: the folder path). Raises FileNotFoundError when `output_dir` or its config.json
-    is missing, ValueError when config.json lacks env_id or has an unknown model_type or a file is corrupt.
+    loading snippet (default: the folder path); `tags` are added to the card's own. `trainer_state` /
+    `training_args` (a `TrainerState` and `TrainingArguments.to_dict()` as dicts) stand in for the folder's
+    trainer_state.json / training_args.* (a Trainer passes its own). Raises FileNotFoundError when
+    `output_dir` or its config.json is missing, ValueError when config.json lacks env_id or has an unknown
+    model_type or a file is corrupt.
     """
     if not TEMPLATE_PATH.is_file():
         raise FileNotFoundError(
@@ -346,10 +378,11 @@ def render_model_card(
     targets = [float(t) for t in config.get("target_returns") or spec.target_returns]
     model_name = model_name or f"{info['short']}-{spec.env_id}"
 
-    trainer_state = (
-        _read_json(folder / "trainer_state.json") if (folder / "trainer_state.json").is_file() else {}
-    )
-    args = load_training_arguments(folder)
+    if trainer_state is None:
+        trainer_state = (
+            _read_json(folder / "trainer_state.json") if (folder / "trainer_state.json").is_file() else {}
+        )
+    args = dict(training_args) if training_args is not None else load_training_arguments(folder)
     hyperparameters = []
     for k in _HYPERPARAMETERS:
         value = _plain(args.get(k))
@@ -371,7 +404,6 @@ def render_model_card(
     rows, eval_source = evaluation_rows(folder, targets)
     has_d4rl = spec.ref_expert_score is not None and any(r["normalized_score"] is not None for r in rows)
     is_fetch = spec.family == "fetch"
-    eval_results = []
     for row in rows:
         if row["return_mean"] is None:
             continue
@@ -389,47 +421,27 @@ def render_model_card(
                 else "n/a"
             ),
         )
-        common = dict(
-            task_type="reinforcement-learning",
-            task_name="Reinforcement Learning",
-            dataset_type=spec.env_id,
-            dataset_name=spec.env_id,
-            # two targets give two results on the same environment; the config tells them apart
-            metric_config=f"target_return={target:g}" if target is not None else None,
-        )
+    rows = [r for r in rows if r["return_mean"] is not None]
+    # The RL convention (huggingface_sb3, sample-factory, cleanrl): one mean_reward per environment. Here it is
+    # the primary (high) target's; the other target, the normalised scores and success rates are in the body.
+    primary = next((r for r in rows if r["target_return"] == targets[0]), rows[0] if rows else None)
+    eval_results = []
+    if primary is not None:
         eval_results.append(
             EvalResult(
+                task_type="reinforcement-learning",
+                task_name="reinforcement-learning",
+                dataset_type=spec.env_id,
+                dataset_name=spec.env_id,
                 metric_type="mean_reward",
                 metric_name="mean_reward",
-                metric_value=mean_reward(row["return_mean"], row["return_std"]),
-                **common,
+                metric_value=mean_reward(primary["return_mean"], primary["return_std"]),
             )
         )
-        if row["normalized_score"] is not None:
-            eval_results.append(
-                EvalResult(
-                    metric_type="normalized_score",
-                    metric_name="D4RL normalized score",
-                    metric_value=round(row["normalized_score"], 2),
-                    **common,
-                )
-            )
-        if row["success_rate"] is not None:
-            eval_results.append(
-                EvalResult(
-                    metric_type="success_rate",
-                    metric_name="success rate",
-                    metric_value=round(row["success_rate"], 4),
-                    **common,
-                )
-            )
-    rows = [r for r in rows if r["return_mean"] is not None]
 
     has_remote_code = "auto_map" in config
-    tags = ["reinforcement-learning", "offline-rl", "hf_s4dm", spec.env_id, *info["tags"]]
-    tags += _FAMILY_TAGS[spec.family]
-    if has_remote_code:
-        tags.append("custom_code")
+    tags = model_tags(config) + (["custom_code"] if has_remote_code else []) + list(tags or [])
+    tags = list(dict.fromkeys(tags))
     card_data = ModelCardData(
         library_name="transformers",
         pipeline_tag="reinforcement-learning",
@@ -457,6 +469,7 @@ def render_model_card(
         epoch=trainer_state.get("epoch"),
         transformers_version=config.get("transformers_version"),
         hyperparameters=hyperparameters,
+        primary_target=_fmt(primary["target_return"], "g") if primary else None,
         curves_png=curves,
         eval_rows=rows,
         eval_step=rows[0]["step"]
@@ -481,14 +494,82 @@ def write_model_card(
     model_name: str | None = None,
     repo_id: str | None = None,
     license: str | None = None,
+    tags: list[str] | None = None,
+    trainer_state: dict[str, Any] | None = None,
+    training_args: dict[str, Any] | None = None,
 ) -> Path:
     """Render the card (see `render_model_card`) and save it as `output_dir/README.md`; returns that path."""
     card = render_model_card(
-        output_dir, dataset_id=dataset_id, model_name=model_name, repo_id=repo_id, license=license
+        output_dir,
+        dataset_id=dataset_id,
+        model_name=model_name,
+        repo_id=repo_id,
+        license=license,
+        tags=tags,
+        trainer_state=trainer_state,
+        training_args=training_args,
     )
     path = Path(output_dir) / "README.md"
     card.save(path)
     return path
+
+
+def check_push_access(repo_id: str | None, output_dir: str | Path, token: str | None = None) -> str:
+    """Check, before any training, that `--push_to_hub` can work: the hub is not in offline mode, the repo id
+    is valid, and a token is there, accepted by the hub and allowed to write. Returns the repo id the Trainer
+    will push to: `repo_id` (`--hub_model_id`), or, as the Trainer does without one, the output_dir's folder
+    name, under the token owner's namespace when it has none.
+
+    Raises ValueError saying what is wrong and what to do. The token check is one request (`whoami`).
+    """
+    from huggingface_hub import get_token, is_offline_mode
+    from huggingface_hub.errors import HfHubHTTPError
+
+    name = repo_id or Path(output_dir).absolute().name
+    where = f"--hub_model_id {repo_id}" if repo_id else f"--push_to_hub without --hub_model_id (repo {name!r})"
+    if is_offline_mode():
+        raise ValueError(
+            f"{where}: the hub is in offline mode (HF_HUB_OFFLINE or TRANSFORMERS_OFFLINE is set), so the push "
+            "would fail after training; unset it, or drop --push_to_hub and push the output_dir later with "
+            "hf_s4dm.hub.push_checkpoint"
+        )
+    if name.count("/") > 1:
+        raise ValueError(f"{where}: a hub repo id is 'name' or 'owner/name', got {name!r}")
+    try:
+        validate_repo_id(name)
+    except HFValidationError as exc:
+        raise ValueError(
+            f"{where}: {name!r} is not a valid hub repo id ({exc}); pass --hub_model_id OWNER/NAME"
+        ) from None
+    token = token or get_token()
+    if not token:
+        raise ValueError(
+            f"{where}: no hub token; log in with `hf auth login`, set HF_TOKEN, or pass --hub_token"
+        )
+    try:
+        info = HfApi().whoami(token=token)
+    except HfHubHTTPError as exc:
+        status = getattr(getattr(exc, "response", None), "status_code", None)
+        if status == 401:
+            raise ValueError(
+                f"{where}: the hub rejected the token (401); log in again with `hf auth login` or pass a valid "
+                "--hub_token"
+            ) from None
+        raise ValueError(
+            f"{where}: the hub could not check the token ({exc}); try again, or drop --push_to_hub"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 - no network: the hub client's transport errors (httpx's ConnectError, ...)
+        raise ValueError(
+            f"{where}: the hub could not be reached ({type(exc).__name__}: {exc}); check the network, or drop "
+            "--push_to_hub and push the output_dir later with hf_s4dm.hub.push_checkpoint"
+        ) from None
+    role = ((info.get("auth") or {}).get("accessToken") or {}).get("role")
+    if role == "read":
+        raise ValueError(
+            f"{where}: the token of {info.get('name')!r} is read-only; create a write token at "
+            "https://huggingface.co/settings/tokens and log in with it"
+        )
+    return name if "/" in name else f"{info.get('name')}/{name}"
 
 
 def push_checkpoint(
@@ -503,6 +584,10 @@ def push_checkpoint(
 ) -> str:
     """Write the model card into `output_dir` and upload the folder to the hub model repo `repo_id` (created
     if needed); returns the repo URL.
+
+    For a run folder already on disk, without a Trainer (a finished run, or one re-evaluated later); during
+    and right after training, use the Trainer's own path (`--push_to_hub`, `trainer.push_to_hub()`), which
+    renders the same card through `DecisionTrainer.create_model_card`.
 
     Skips `PUSH_IGNORE_PATTERNS` (checkpoint-*/ subfolders, training_args.bin). Raises ValueError for a bad
     `repo_id` and FileNotFoundError when `output_dir` lacks config.json or model.safetensors, both before any

@@ -5,7 +5,13 @@
 - the S4 parameter group (Δ, A, B, P at lr <= 1e-3, weight decay 0) wherever the model has S4 layers;
 - `evaluate()` that, besides the held-out action loss, rolls the model out in its real environment and
   reports `eval_return_mean`, `eval_return_sem`, `eval_normalized_score` (and `eval_success_rate` for Fetch),
-  which reach every logger (as `eval/...`) and which `metric_for_best_model` can select on.
+  which reach every logger (as `eval/...`) and which `metric_for_best_model` can select on. The rollouts run
+  at every `eval_steps` with or without a held-out set; under data parallelism each process plays its share
+  of the episodes and the records are gathered;
+- `output_dir/rollouts.jsonl` (every evaluation's per-episode records) and, with `JsonLogCallback`,
+  `output_dir/log.jsonl`: started afresh by a new run; a resumed run keeps the rows up to its checkpoint;
+- `create_model_card()` rendering the project's RL card (hf_s4dm/hub.py), so the Trainer's own hub path
+  (`--push_to_hub`, `--hub_strategy`, `trainer.push_to_hub()`) uploads it.
 
 `warm_start_model` builds a model from a saved checkpoint's config and weights, grown to a longer horizon
 where needed (a length curriculum: train at T, go on at 10 T), for `examples/train.py --init_from`.
@@ -13,17 +19,29 @@ where needed (a length curriculum: train at T, go on at 10 T), for `examples/tra
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
+import logging
 import math
 import os
 from pathlib import Path
 from typing import Any
 
 import torch
+from tqdm.auto import tqdm
 from transformers import AutoConfig, AutoModel, PretrainedConfig, Trainer, TrainerCallback
+from transformers.trainer_utils import IntervalStrategy
 
+from .envs.specs import get_spec
+from .evaluation import EpisodeRecord, EvaluationResult
 from .evaluation import evaluate as rollout
 from .ssm import ssm_parameter_groups
+
+logger = logging.getLogger(__name__)
+
+ROLLOUTS_FILE = "rollouts.jsonl"
+LOG_FILE = "log.jsonl"
 
 
 def action_loss(
@@ -37,12 +55,48 @@ def action_loss(
     return (((action_preds - labels) ** 2) * mask).sum() / n
 
 
+def restart_records(path: str | Path, resumed_step: int) -> None:
+    """Bring a run's JSON-lines record file (log.jsonl, rollouts.jsonl: one object with a "step" per line) to
+    the start of training: removed for a new run (`resumed_step` 0), so a rerun in the same output_dir reports
+    only itself; for a run resumed from the checkpoint at `resumed_step`, cut to the rows up to that step (the
+    Trainer logs and evaluates a step before it saves it; later rows belong to steps the resumed run repeats).
+    The callbacks leave the files alone during a hyperparameter search: its trials share them, each row
+    tagged with its trial, and a resumed search keeps the finished trials' rows.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return
+    if resumed_step <= 0:
+        path.unlink()
+        return
+    kept = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            step = json.loads(line).get("step")
+        except (json.JSONDecodeError, AttributeError):
+            continue  # a line cut short by a crash: no step to keep it for
+        if isinstance(step, int) and step <= resumed_step:
+            kept.append(line + "\n")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(kept), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+class _RolloutRecordsCallback(TrainerCallback):
+    """Starts `rollouts.jsonl` afresh on a new run and cuts it back to the checkpoint on resume."""
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        if state.is_world_process_zero and not state.is_hyper_param_search:
+            restart_records(Path(args.output_dir) / ROLLOUTS_FILE, state.global_step)
+
+
 class DecisionTrainer(Trainer):
     """`Trainer` for the three offline-RL models.
 
     `rollout_kwargs` configures the environment evaluation (env_id, n_episodes, target_returns, seed, context,
-    max_episode_steps; None disables it). `eval_data_collator` collates the held-out segments (its own
-    episodes, the training statistics); default: the training collator.
+    max_episode_steps; None disables it); with it, `eval_strategy` needs no `eval_dataset` (rollouts alone are
+    an evaluation). `eval_data_collator` collates the held-out segments (its own episodes, the training
+    statistics); default: the training collator. `dataset_name` names the offline dataset in the model card.
     """
 
     def __init__(
@@ -50,12 +104,39 @@ class DecisionTrainer(Trainer):
         *args,
         rollout_kwargs: dict[str, Any] | None = None,
         eval_data_collator: Any | None = None,
+        dataset_name: str | None = None,
         **kwargs,
     ) -> None:
-        super().__init__(*args, **kwargs)
+        given = inspect.signature(Trainer.__init__).bind_partial(None, *args, **kwargs).arguments
+        training_args, eval_dataset = given.get("args"), given.get("eval_dataset")
+        # Trainer.__init__ refuses eval_strategy without an eval_dataset; here the rollouts are the evaluation.
+        rollouts_only = (
+            rollout_kwargs is not None
+            and eval_dataset is None
+            and training_args is not None
+            and training_args.eval_strategy != IntervalStrategy.NO
+        )
+        strategy = training_args.eval_strategy if rollouts_only else None
+        if rollouts_only:
+            training_args.eval_strategy = IntervalStrategy.NO
+        try:
+            super().__init__(*args, **kwargs)
+        finally:
+            if rollouts_only:
+                training_args.eval_strategy = strategy
         self.rollout_kwargs = rollout_kwargs
         self.eval_data_collator = eval_data_collator
+        self.dataset_name = dataset_name
         self.loss_is_scaled_for_ga = False  # action_loss is a per-batch mean
+        # compute_loss ignores num_items_in_batch: do not count (and gather) it every step. S4DM and BC say so
+        # themselves (accepts_loss_kwargs = False); transformers' DecisionTransformerModel does not.
+        self.model_accepts_loss_kwargs = False
+        self.add_callback(_RolloutRecordsCallback())
+        if self.model is not None and hasattr(self.model, "add_model_tags"):
+            # the hub layer's tags, for model.push_to_hub() and trainer.push_to_hub()
+            from .hub import model_tags
+
+            self.model.add_model_tags(model_tags(self.model.config))
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         labels = inputs.pop("labels")
@@ -92,34 +173,90 @@ class DecisionTrainer(Trainer):
         self, eval_dataset=None, ignore_keys=None, metric_key_prefix: str = "eval"
     ) -> dict[str, float]:
         metrics: dict[str, float] = {}
-        if eval_dataset is not None or self.eval_dataset is not None:
+        held_out = eval_dataset is not None or self.eval_dataset is not None
+        if held_out:
             metrics.update(super().evaluate(eval_dataset, ignore_keys, metric_key_prefix))
         if self.rollout_kwargs is None:
             return metrics
         kwargs = dict(self.rollout_kwargs)
         targets = kwargs.pop("target_returns", None) or [None]
+        n_episodes, seed = kwargs.pop("n_episodes", 10), kwargs.pop("seed", 0)
+        # This process's share of the episodes (all of them on one process): a contiguous block of the seeds.
+        rank, world = self.args.process_index, max(self.args.world_size, 1)
+        first, stop = rank * n_episodes // world, (rank + 1) * n_episodes // world
+        if world > 1:
+            logger.info(
+                "process %d of %d: rollouts of %d of the %d episodes (seeds %d-%d)",
+                rank, world, stop - first, n_episodes, seed + first, seed + stop - 1,
+            )  # fmt: skip
+        horizon = kwargs.get("max_episode_steps") or get_spec(
+            kwargs.get("env_id") or self.model.config.env_id
+        ).max_episode_steps
+        # One bar per evaluation, on the main process: every target's rollout advances it by its horizon.
+        bar = tqdm(
+            total=len(targets) * horizon,
+            desc=f"rollouts at step {self.state.global_step}",
+            unit="step",
+            leave=False,
+            disable=bool(self.args.disable_tqdm) or not self.is_world_process_zero(),
+        )
         rollout_metrics: dict[str, float] = {}
         records = []
-        for i, target in enumerate(targets):
-            # metric names of the first target are plain (eval_return_mean); further targets get a suffix
-            tag = "" if i == 0 else f"_target{i}"
-            result = rollout(self.model, target_return=target, progress=False, **kwargs)
-            for k, v in result.aggregates().items():
-                if v is not None:
-                    rollout_metrics[f"{metric_key_prefix}_{k}{tag}"] = float(v)
-            records.append(result.to_dict())
+        try:
+            for i, target in enumerate(targets):
+                local = None
+                if stop > first:
+                    local = rollout(
+                        self.model, target_return=target, n_episodes=stop - first, seed=seed + first,
+                        progress=bar, **kwargs,
+                    )  # fmt: skip
+                else:
+                    bar.update(horizon)
+                result = self._gather_rollouts(local)
+                # metric names of the first target are plain (eval_return_mean); further targets get a suffix
+                tag = "" if i == 0 else f"_target{i}"
+                for k, v in result.aggregates().items():
+                    if v is not None:
+                        rollout_metrics[f"{metric_key_prefix}_{k}{tag}"] = float(v)
+                records.append(result.to_dict())
+        finally:
+            bar.close()
         self._write_rollouts(records)
         # `Trainer.evaluate` has already logged and called `on_evaluate` for the loss; log the rollouts too
         self.log(rollout_metrics)
+        if not held_out:
+            # rollouts alone: this is the evaluation the callbacks hear of (and on_evaluate clears the
+            # control's should_evaluate, or the epoch's end would evaluate the same step again)
+            self.control = self.callback_handler.on_evaluate(self.args, self.state, self.control, rollout_metrics)
         metrics.update(rollout_metrics)
         return metrics
+
+    def _gather_rollouts(self, local: EvaluationResult | None) -> EvaluationResult:
+        """One target's evaluation over every process's episodes, in seed order (on one process: `local`)."""
+        if self.args.world_size <= 1:
+            return local
+        from accelerate.utils import gather_object
+
+        parts = [p for p in gather_object([None if local is None else local.to_dict()]) if p is not None]
+        first = parts[0]
+        return EvaluationResult(
+            env_id=first["env_id"],
+            model_type=first["model_type"],
+            target_return=first["target_return"],
+            context=first["context"],
+            episodes=sorted(
+                (EpisodeRecord(**e) for p in parts for e in p["episodes"]), key=lambda e: e.seed
+            ),
+            wall_time_s=max(p["wall_time_s"] for p in parts),
+            max_episode_steps=first["max_episode_steps"],
+        )
 
     def _write_rollouts(self, records: list[dict]) -> None:
         """Every evaluation's per-episode records, one JSON line per target, for the report command."""
         if not self.is_world_process_zero():
             return
         os.makedirs(self.args.output_dir, exist_ok=True)
-        with open(os.path.join(self.args.output_dir, "rollouts.jsonl"), "a", encoding="utf-8") as f:
+        with open(os.path.join(self.args.output_dir, ROLLOUTS_FILE), "a", encoding="utf-8") as f:
             trial = getattr(getattr(self, "_trial", None), "number", None)  # a hyperparameter-search trial
             for rec in records:
                 head = {"step": self.state.global_step, "epoch": self.state.epoch}
@@ -127,15 +264,59 @@ class DecisionTrainer(Trainer):
                     head["trial"] = trial
                 f.write(json.dumps({**head, **rec}) + "\n")
 
+    def create_model_card(
+        self,
+        language: str | None = None,
+        license: str | None = None,
+        tags: str | list[str] | None = None,
+        model_name: str | None = None,
+        finetuned_from: str | None = None,
+        tasks: str | list[str] | None = None,
+        dataset_tags: str | list[str] | None = None,
+        dataset: str | list[str] | None = None,
+        dataset_args: str | list[str] | None = None,
+    ) -> None:
+        """Write the project's RL model card (`hf_s4dm.hub.render_model_card`) to `output_dir/README.md`, in
+        place of the Trainer's generic one; `Trainer.push_to_hub` calls this before uploading output_dir.
+
+        Reads the saved model (config.json) in output_dir, its rollouts.jsonl / log.jsonl, and this Trainer's
+        state and arguments (when it has trained; else the folder's trainer_state.json and training_args.*). `dataset` defaults to the `dataset_name` given to the Trainer; `tags` are added
+        to the card's own; `language`, `finetuned_from`, `tasks`, `dataset_tags` and `dataset_args` (text-model
+        fields) are not used.
+        """
+        if not self.is_world_process_zero():
+            return
+        from .hub import write_model_card  # the hub layer renders the card; training only hands it the run
+
+        if isinstance(dataset, (list, tuple)):
+            dataset = dataset[0] if dataset else None
+        write_model_card(
+            self.args.output_dir,
+            dataset_id=dataset or self.dataset_name,
+            model_name=model_name,
+            repo_id=getattr(self, "hub_model_id", None) or self.args.hub_model_id,
+            license=license,
+            tags=[tags] if isinstance(tags, str) else tags,
+            # a Trainer that trained describes its own run; one built only to push a saved folder defers to
+            # the folder's trainer_state.json and training_args.*
+            trainer_state=dataclasses.asdict(self.state) if self.state.global_step else None,
+            training_args=self.args.to_dict() if self.state.global_step else None,
+        )
+
 
 class JsonLogCallback(TrainerCallback):
-    """Appends every log (losses, learning rate, eval metrics) as one JSON line to `output_dir/log.jsonl`."""
+    """Appends every log (losses, learning rate, eval metrics) as one JSON line to `output_dir/log.jsonl`;
+    a new run starts the file afresh, a resumed run keeps the rows up to its checkpoint (`restart_records`)."""
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        if state.is_world_process_zero and not state.is_hyper_param_search:
+            restart_records(Path(args.output_dir) / LOG_FILE, state.global_step)
 
     def on_log(self, args, state, control, logs=None, **kwargs):
         if not state.is_world_process_zero or not logs:
             return
         os.makedirs(args.output_dir, exist_ok=True)
-        with open(os.path.join(args.output_dir, "log.jsonl"), "a", encoding="utf-8") as f:
+        with open(os.path.join(args.output_dir, LOG_FILE), "a", encoding="utf-8") as f:
             f.write(json.dumps({"step": state.global_step, "epoch": state.epoch, **logs}) + "\n")
 
 

@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+from concurrent.futures import Future
 from pathlib import Path
 
 import matplotlib.image
 import pytest
-from huggingface_hub import HfApi, ModelCard, metadata_load
+from huggingface_hub import CommitInfo, HfApi, ModelCard, metadata_load
+from huggingface_hub.utils._paths import DEFAULT_IGNORE_PATTERNS
 from huggingface_hub.hf_api import RepoUrl
 from huggingface_hub.utils import filter_repo_objects
 
@@ -60,48 +62,239 @@ def test_card_metadata_matches_the_last_evaluation(run_dir):
     config = json.loads((run_dir / "config.json").read_text())
     expected = last_evaluation(run_dir)
     assert len(expected) == len(config["target_returns"]) == 2
+    high, low = config["target_returns"]
 
     path = write_model_card(run_dir, dataset_id="t/hopper/random-v0")
     assert path == run_dir / "README.md"
     meta = metadata_load(path)
     assert meta["library_name"] == "transformers"
-    for tag in ("reinforcement-learning", "offline-rl", "hf_s4dm", "s4", config["env_id"]):
+    for tag in ("reinforcement-learning", "deep-reinforcement-learning", "offline-rl", "hf_s4dm", "s4",
+                config["env_id"]):  # fmt: skip
         assert tag in meta["tags"], tag
     assert "behavior-cloning" not in meta["tags"]
 
+    # the RL convention (huggingface_sb3, sample-factory, cleanrl): one mean_reward per environment, at the
+    # primary (high) target
     (entry,) = meta["model-index"]
-    results = entry["results"]
-    assert {r["task"]["type"] for r in results} == {"reinforcement-learning"}
-    assert {r["dataset"]["name"] for r in results} == {config["env_id"]}
-    metrics = [m for r in results for m in r["metrics"]]
-    rewards = {m["config"]: m["value"] for m in metrics if m["type"] == "mean_reward"}
-    for target, agg in expected.items():
-        value = rewards[f"target_return={target:g}"]
-        mean, std = (float(x) for x in value.split(" +/- "))
-        assert mean == pytest.approx(agg["return_mean"], abs=0.005)
-        assert std == pytest.approx(agg["return_std"], abs=0.005)
-    scores = [m["value"] for m in metrics if m["type"] == "normalized_score"]
-    assert scores == pytest.approx([round(a["normalized_score"], 2) for a in expected.values()], abs=0.01)
-    assert not [m for m in metrics if m["type"] == "success_rate"]  # Hopper: no success rate
+    (result,) = entry["results"]
+    assert result["task"]["type"] == "reinforcement-learning"
+    assert result["dataset"] == {"name": config["env_id"], "type": config["env_id"]}
+    (metric,) = result["metrics"]
+    assert metric["type"] == "mean_reward" and metric["name"] == "mean_reward"
+    mean, std = (float(x) for x in metric["value"].split(" +/- "))
+    assert mean == pytest.approx(expected[high]["return_mean"], abs=0.005)
+    assert std == pytest.approx(expected[high]["return_std"], abs=0.005)
 
-    # the loaded card carries the same results through huggingface_hub's own parser
+    # the loaded card carries the same result through huggingface_hub's own parser
     card = ModelCard.load(path)
     assert card.data.model_name == entry["name"]
-    assert {r.metric_type for r in card.data.eval_results} == {"mean_reward", "normalized_score"}
+    assert [r.metric_type for r in card.data.eval_results] == ["mean_reward"]
 
+    # the low target and the normalised scores are in the body
     text = card.text
+    for target, agg in expected.items():
+        row = next(line for line in text.splitlines() if line.startswith(f"| {target:g} |"))
+        assert f"{agg['return_mean']:.2f} ± {agg['return_std']:.2f}" in row
+        assert f"| {agg['normalized_score']:.1f} |" in row
+    assert f"at\nthe primary target return {high:g}" in text or f"primary target return {high:g}" in text
     assert "![Training curves" in text and "(training_curves.png)" in text
     assert "`diag`" in text and "| state size (`d_state`) | 8 |" in text
     assert "Walker2d-v5's foot friction" in text  # D4RL scores appear, so the v5-vs-v2 caveat does
     assert "trust_remote_code=True" in text  # S4DM ships its source files
     assert "(10 episodes" in text  # dataset size read from the local Minari dataset
-    for target in expected:
-        assert f"| {target:g} |" in text
+    assert low != high
 
     png = run_dir / "training_curves.png"
     assert png.read_bytes()[:8] == PNG_SIGNATURE
     height, width, _ = matplotlib.image.imread(png).shape
     assert width > height > 100
+
+
+@pytest.fixture
+def hub(monkeypatch):
+    """The hub's HTTP layer replaced: `HfApi.whoami`, `create_repo`, `upload_folder` and `create_commit` record
+    what they are asked (the files an upload_folder would send, with their bytes) and succeed. The tests stay
+    in offline mode unless they leave it, so nothing else can reach a network."""
+    calls: dict[str, list] = {"whoami": [], "repos": [], "uploads": [], "commits": []}
+
+    def whoami(self, token=None, **kwargs):
+        calls["whoami"].append(token)
+        return {"name": "someone", "auth": {"accessToken": {"role": calls.get("role", "write")}}}
+
+    def create_repo(self, repo_id, *, token=None, private=None, exist_ok=False, **kwargs):
+        full = repo_id if "/" in repo_id else f"someone/{repo_id}"
+        calls["repos"].append({"repo_id": full, "private": private, "exist_ok": exist_ok, "token": token})
+        return RepoUrl(f"https://huggingface.co/{full}")
+
+    def commit_info(repo_id, message):
+        return CommitInfo(commit_url=f"https://huggingface.co/{repo_id}/commit/{'0' * 40}",
+                          commit_message=message, commit_description="", oid="0" * 40)  # fmt: skip
+
+    def upload_folder(self, *, repo_id, folder_path, path_in_repo=None, commit_message=None, revision=None,
+                      allow_patterns=None, ignore_patterns=None, run_as_future=False, **kwargs):  # fmt: skip
+        root = Path(folder_path)
+        files = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+        ignore = [*(ignore_patterns or []), *DEFAULT_IGNORE_PATTERNS]
+        prefix = f"{path_in_repo.strip('/')}/" if path_in_repo else ""
+        sent = {prefix + f: (root / f).read_bytes() for f in filter_repo_objects(files, allow_patterns=allow_patterns, ignore_patterns=ignore)}
+        calls["uploads"].append(
+            {"repo_id": repo_id, "message": commit_message, "revision": revision, "files": sent, **kwargs}
+        )
+        if not run_as_future:
+            return commit_info(repo_id, commit_message)
+        future = Future()
+        future.set_result(commit_info(repo_id, commit_message))
+        return future
+
+    def create_commit(self, repo_id, operations, *, commit_message, revision=None, **kwargs):
+        files = {}
+        for op in operations:
+            source = op.path_or_fileobj
+            files[op.path_in_repo] = Path(source).read_bytes() if isinstance(source, (str, Path)) else source
+        calls["commits"].append({"repo_id": repo_id, "message": commit_message, "revision": revision,
+                                 "files": files})  # fmt: skip
+        return commit_info(repo_id, commit_message)
+
+    for name, fn in (("whoami", whoami), ("create_repo", create_repo), ("upload_folder", upload_folder),
+                     ("create_commit", create_commit)):  # fmt: skip
+        monkeypatch.setattr(HfApi, name, fn)
+    return calls
+
+
+def go_online(monkeypatch, tmp_path, token: str | None = "hf_test") -> None:
+    """Leave the tests' offline mode, with `token` as the only hub token there is (None: no token at all)."""
+    import huggingface_hub.constants
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_TOKEN_PATH", str(tmp_path / "no-token"))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_STORED_TOKENS_PATH", str(tmp_path / "no-tokens"))
+    monkeypatch.delenv("HF_TOKEN", raising=False)
+    monkeypatch.delenv("HUGGING_FACE_HUB_TOKEN", raising=False)
+    if token is not None:
+        monkeypatch.setenv("HF_TOKEN", token)
+
+
+def trainer_on(folder: Path, **args):
+    """A DecisionTrainer over the checkpoint saved in `folder`, as one builds to push a finished run."""
+    from transformers import AutoModel, TrainingArguments
+
+    from hf_s4dm.training import DecisionTrainer
+
+    model = AutoModel.from_pretrained(folder)
+    return DecisionTrainer(
+        model=model,
+        args=TrainingArguments(output_dir=str(folder), report_to="none", use_cpu=True, **args),
+        dataset_name="t/hopper/random-v0",
+    )
+
+
+def test_trainer_create_model_card_is_the_rl_card(run_dir, tmp_path):
+    folder = tmp_path / "run"
+    shutil.copytree(run_dir, folder)
+    (folder / "README.md").unlink(missing_ok=True)
+    trainer_on(folder).create_model_card()
+    meta = metadata_load(folder / "README.md")
+    assert {"reinforcement-learning", "deep-reinforcement-learning", "s4dm", "Hopper-v5"} <= set(meta["tags"])
+    (metric,) = meta["model-index"][0]["results"][0]["metrics"]
+    high = json.loads((folder / "config.json").read_text())["target_returns"][0]
+    assert metric["value"] == f"{last_evaluation(folder)[high]['return_mean']:.2f} +/- " + metric["value"].split(" +/- ")[1]
+    text = (folder / "README.md").read_text()
+    assert "`t/hopper/random-v0`" in text and "Trained for:** 6 optimiser steps" in text
+
+
+def test_trainer_push_to_hub_uploads_the_rl_card_and_the_weights(run_dir, tmp_path, hub):
+    folder = tmp_path / "run"
+    shutil.copytree(run_dir, folder)
+    assert any(p.name.startswith("checkpoint-") for p in folder.iterdir())
+    trainer = trainer_on(folder, hub_model_id="someone/s4dm-hopper", hub_private_repo=True)
+    trainer.push_to_hub()
+    assert hub["repos"] == [{"repo_id": "someone/s4dm-hopper", "private": True, "exist_ok": True, "token": None}]
+    (upload,) = hub["uploads"]
+    assert upload["repo_id"] == "someone/s4dm-hopper"
+    files = upload["files"]
+    for name in ("README.md", "config.json", "model.safetensors", "modeling_s4dm.py", "training_curves.png"):
+        assert name in files, name
+    assert not [f for f in files if f.startswith("checkpoint-")]
+    card = files["README.md"].decode()
+    assert "mean_reward" in card and "deep-reinforcement-learning" in card
+    assert 'AutoModel.from_pretrained("someone/s4dm-hopper")' in card
+    assert files["model.safetensors"] == (folder / "model.safetensors").read_bytes()
+
+
+def test_model_push_to_hub_carries_the_tags(run_dir, tmp_path, hub):
+    folder = tmp_path / "run"
+    shutil.copytree(run_dir, folder)
+    model = trainer_on(folder).model  # the Trainer tags the model it trains
+    model.push_to_hub("someone/s4dm-hopper")
+    (commit,) = hub["commits"]
+    assert "model.safetensors" in commit["files"] and "config.json" in commit["files"]
+    tags = ModelCard(commit["files"]["README.md"].decode()).data.tags
+    assert {"reinforcement-learning", "deep-reinforcement-learning", "offline-rl", "s4dm", "Hopper-v5"} <= set(tags)
+
+
+def train_args(out: Path, steps: int) -> list[str]:
+    return [
+        "--dataset", "t/hopper/random-v0", "--output_dir", str(out), "--mode", "diag", "--init", "lin",
+        "--hidden_size", "16", "--n_layer", "1", "--d_state", "8", "--context_length", "10",
+        "--validation_episodes", "0", "--max_steps", str(steps), "--eval_steps", "3", "--save_steps", "3",
+        "--logging_steps", "1", "--eval_episodes", "2", "--per_device_train_batch_size", "4",
+        "--disable_tqdm", "true",
+    ]  # fmt: skip
+
+
+def test_train_push_to_hub_takes_the_trainer_path(run_dir, tmp_path, monkeypatch, hub):
+    """--push_to_hub with the Trainer's own flags: the repo is made private, every save pushes (with
+    --hub_strategy checkpoint, the checkpoint too, as last-checkpoint/), all to --hub_revision, and the last
+    push carries the RL card and the weights without checkpoint folders."""
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        from train import main
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    go_online(monkeypatch, tmp_path)
+    out = tmp_path / "push"
+    main(train_args(out, 6) + ["--push_to_hub", "true", "--hub_model_id", "someone/s4dm-hopper",
+                               "--hub_strategy", "checkpoint", "--hub_private_repo", "true",
+                               "--hub_revision", "dev"])  # fmt: skip
+    assert hub["whoami"] == ["hf_test"]  # the token was checked before training
+    assert {r["repo_id"] for r in hub["repos"]} == {"someone/s4dm-hopper"}
+    assert all(r["private"] is True for r in hub["repos"])
+    uploads = hub["uploads"]
+    assert {u["revision"] for u in uploads} == {"dev"}
+    messages = [u["message"] for u in uploads]
+    assert messages.count("Training in progress, step 3") == 1 and messages[-1] == "End of training"
+    assert any(f.startswith("last-checkpoint/") for u in uploads for f in u["files"])  # --hub_strategy checkpoint
+    final = uploads[-1]["files"]
+    assert not [f for f in final if f.startswith(("checkpoint-", "last-checkpoint/"))]
+    assert final["model.safetensors"] == (out / "model.safetensors").read_bytes()
+    meta = metadata_load(out / "README.md")
+    assert final["README.md"] == (out / "README.md").read_bytes()
+    assert meta["model-index"][0]["results"][0]["metrics"][0]["type"] == "mean_reward"
+    assert 'AutoModel.from_pretrained("someone/s4dm-hopper")' in final["README.md"].decode()
+
+
+def test_a_push_that_cannot_work_stops_before_training(run_dir, tmp_path, monkeypatch, hub):
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        from train import main
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    out = tmp_path / "nopush"
+    push = ["--push_to_hub", "true", "--hub_model_id", "someone/s4dm-hopper"]
+
+    def refused(match, extra=push):
+        with pytest.raises(ValueError, match=match):
+            main(train_args(out, 3) + extra)
+        assert not out.exists() and not hub["repos"] and not hub["uploads"]
+
+    refused("offline mode")  # the tests' own HF_HUB_OFFLINE=1
+    go_online(monkeypatch, tmp_path, token=None)
+    refused("no hub token.*hf auth login")
+    refused("not a valid hub repo id", ["--push_to_hub", "true", "--hub_model_id", "some one/x"])
+    refused("'owner/name'", ["--push_to_hub", "true", "--hub_model_id", "a/b/c"])
+    go_online(monkeypatch, tmp_path)
+    hub["role"] = "read"
+    refused("read-only")
 
 
 def test_push_uploads_the_checkpoint_with_its_card(run_dir, monkeypatch):

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import transformers
 from safetensors.torch import load_file
 from transformers import AutoModel, DecisionTransformerModel
 
@@ -108,6 +109,74 @@ def test_resume_continues_exactly(minari_dir, tmp_path):
     assert not all(torch.equal(a[k], c[k]) for k in a)  # the last N steps did change the parameters
 
 
+def jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_rerun_with_overwrite_output_dir_reports_only_itself(minari_dir, tmp_path):
+    """A 6-step run, then a 4-step rerun in the same output_dir: rollouts.jsonl, log.jsonl, the card and its
+    model-index hold the rerun's evaluations only."""
+    from huggingface_hub import metadata_load
+
+    out = tmp_path / "run"
+    main(base_args(out, "bc", 6) + ["--eval_steps", "3", "--save_strategy", "no", "--validation_episodes", "0"])
+    assert sorted({r["step"] for r in jsonl(out / "rollouts.jsonl")}) == [3, 6]
+    main(base_args(out, "bc", 4) + ["--eval_steps", "2", "--save_strategy", "no", "--validation_episodes", "0",
+                                    "--overwrite_output_dir", "true", "--eval_seed", "500"])  # fmt: skip
+    rollouts = jsonl(out / "rollouts.jsonl")
+    assert sorted(r["step"] for r in rollouts) == [2, 2, 4, 4]
+    assert {e["seed"] for r in rollouts for e in r["episodes"]} == {500, 501}
+    assert max(r["step"] for r in jsonl(out / "log.jsonl")) == 4
+    card = (out / "README.md").read_text()
+    assert "Trained for:** 4 optimiser steps" in card
+    high = next(r for r in rollouts if r["step"] == 4 and r["target_return"] == 3600.0)["aggregates"]
+    (metric,) = metadata_load(out / "README.md")["model-index"][0]["results"][0]["metrics"]
+    assert metric["value"] == f"{high['return_mean']:.2f} +/- {high['return_std']:.2f}"
+
+
+def test_resume_keeps_no_rows_past_its_checkpoint(minari_dir, tmp_path):
+    """7 steps (evaluations at 2, 4, 6 and the final one at 7; checkpoints at 3 and 6), then a 6-step run resumed
+    from checkpoint-3: the first run's rows after step 3 are gone (4 and 6 are evaluated again, once; 7 is not
+    reached again), its rows up to step 3 stay."""
+    out = tmp_path / "run"
+    args = ["--save_steps", "3", "--save_total_limit", "5", "--eval_steps", "2", "--validation_episodes", "0",
+            "--logging_steps", "1"]
+    main(base_args(out, "bc", 7) + args)
+    first = jsonl(out / "rollouts.jsonl")
+    assert sorted({r["step"] for r in first}) == [2, 4, 6, 7]
+    main(base_args(out, "bc", 6) + args + ["--resume_from_checkpoint", str(out / "checkpoint-3")])
+    rollouts = jsonl(out / "rollouts.jsonl")
+    keys = [(r["step"], r["target_return"]) for r in rollouts]
+    assert sorted(keys) == sorted((s, t) for s in (2, 4, 6) for t in (3600.0, 1800.0))  # no duplicate, no orphan
+    assert [r for r in rollouts if r["step"] == 2] == [r for r in first if r["step"] == 2]
+    assert [r["step"] for r in jsonl(out / "log.jsonl") if "loss" in r] == [1, 2, 3, 4, 5, 6]
+
+
+def test_rollouts_every_eval_steps_without_a_held_out_set(minari_dir, tmp_path):
+    out = tmp_path / "run"
+    main(base_args(out, "bc", 4) + ["--validation_episodes", "0", "--eval_steps", "2", "--save_strategy", "no"])
+    log = jsonl(out / "log.jsonl")
+    assert [r["step"] for r in log if "eval_return_mean" in r] == [2, 4]
+    assert not [r for r in log if "eval_loss" in r]
+    assert sorted({r["step"] for r in jsonl(out / "rollouts.jsonl")}) == [2, 4]
+
+
+def test_log_levels_as_transformers_examples(minari_dir, tmp_path, caplog):
+    """INFO from this script and transformers on the main process by default; --log_level warning silences
+    both (and no set_verbosity_warning() overrides --log_level info)."""
+    import logging
+
+    caplog.set_level(logging.DEBUG)
+    args = ["--eval_strategy", "no", "--save_strategy", "no", "--eval_episodes", "0"]
+    main(base_args(tmp_path / "a", "bc", 2) + args)
+    assert any(r.name == "hf_s4dm.train" and r.levelno == logging.INFO for r in caplog.records)
+    assert transformers.utils.logging.get_verbosity() == logging.INFO
+    caplog.clear()
+    main(base_args(tmp_path / "b", "bc", 2) + args + ["--log_level", "warning"])
+    assert not [r for r in caplog.records if r.name.startswith("hf_s4dm") and r.levelno < logging.WARNING]
+    assert transformers.utils.logging.get_verbosity() == logging.WARNING
+
+
 def test_two_process_data_parallel_on_cpu(minari_dir, tmp_path):
     trace = tmp_path / "segments.jsonl"
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
@@ -138,27 +207,6 @@ def test_bad_arguments_stop_before_training(minari_dir, tmp_path, extra, message
     with pytest.raises((ValueError, FileNotFoundError), match=message):
         main(base_args(out, "s4dm", 5) + extra)
     assert not (out / "log.jsonl").exists() and not (out / "model.safetensors").exists()
-
-
-def test_push_to_hub_uploads_the_checkpoint_with_its_card(minari_dir, tmp_path, monkeypatch):
-    """`--push_to_hub --hub_model_id` uploads once, at the end, with the rendered card; only HTTP is mocked."""
-    from huggingface_hub import HfApi, RepoUrl
-
-    calls = {}
-
-    def create_repo(self, repo_id, **kw):
-        calls["repo"] = repo_id
-        return RepoUrl(f"https://huggingface.co/{repo_id}")
-
-    monkeypatch.setattr(HfApi, "create_repo", create_repo)
-    monkeypatch.setattr(HfApi, "upload_folder", lambda self, **kw: calls.setdefault("upload", kw))
-    out = tmp_path / "push"
-    main(base_args(out, "bc", 6) + ["--eval_strategy", "no", "--save_strategy", "no", "--push_to_hub", "true",
-                                    "--hub_model_id", "someone/bc-hopper"])  # fmt: skip
-    assert calls["repo"] == "someone/bc-hopper"
-    assert Path(calls["upload"]["folder_path"]) == out and calls["upload"]["repo_id"] == "someone/bc-hopper"
-    card = (out / "README.md").read_text()
-    assert "reinforcement-learning" in card and "Hopper-v5" in card
 
 
 def test_bad_hub_id_stops_before_training(minari_dir, tmp_path):
