@@ -11,9 +11,9 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 from huggingface_hub import CommitInfo, HfApi, ModelCard, metadata_load
-from huggingface_hub.utils._paths import DEFAULT_IGNORE_PATTERNS
 from huggingface_hub.hf_api import RepoUrl
 from huggingface_hub.utils import filter_repo_objects
+from huggingface_hub.utils._paths import DEFAULT_IGNORE_PATTERNS
 
 from hf_s4dm.hub import PUSH_IGNORE_PATTERNS, push_checkpoint, render_model_card, write_model_card
 from hf_s4dm.plots import plot_training_curves
