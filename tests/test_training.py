@@ -178,13 +178,23 @@ def test_log_levels_as_transformers_examples(minari_dir, tmp_path, caplog):
 
 
 def test_two_process_data_parallel_on_cpu(minari_dir, tmp_path):
+    """Two gloo processes: different segments per rank; the 3 evaluation episodes split 1 + 2 over the ranks and
+    gathered into one record per target; --log_level / --log_level_replica honoured per rank."""
     trace = tmp_path / "segments.jsonl"
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
            str(ROOT / "examples" / "train.py")] + base_args(tmp_path / "ddp", "s4dm", 3) + [
-        "--eval_strategy", "no", "--save_strategy", "no", "--eval_episodes", "0", "--trace_segments", str(trace)]  # fmt: skip
+        "--eval_strategy", "steps", "--eval_steps", "3", "--save_strategy", "no", "--eval_episodes", "3",
+        "--log_level", "warning", "--log_level_replica", "info", "--trace_segments", str(trace)]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    logs = proc.stdout + proc.stderr
+    assert "process 1 of 2: rollouts of 2 of the 3 episodes (seeds 10001-10002)" in logs  # replica at INFO
+    assert "process 0 of 2" not in logs  # the main process at WARNING
+    rollouts = [json.loads(line) for line in (tmp_path / "ddp" / "rollouts.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["target_return"]) for r in rollouts] == [(3, 3600.0), (3, 1800.0)]
+    for r in rollouts:
+        assert [e["seed"] for e in r["episodes"]] == [10000, 10001, 10002] and r["aggregates"]["episodes"] == 3
     rows = [json.loads(line) for line in trace.read_text().splitlines()]
     seen = {r: {(x["episode"], x["start"]) for x in rows if x["rank"] == r} for r in (0, 1)}
     assert len([x for x in rows if x["rank"] == 0]) == len([x for x in rows if x["rank"] == 1]) == 3 * 16
