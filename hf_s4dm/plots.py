@@ -2,8 +2,9 @@
 
 `plot_training_curves` draws one PNG with two panels: the action-MSE losses against the optimiser step, and the
 evaluation return mean ± s.e. against the step, one line per target return. It takes one run or a list of
-runs (each a `log.jsonl` path), so the model card and the report command share it. matplotlib's Agg backend is
-used: no display is needed.
+runs (each a `log.jsonl` path), so the model card and the report command share it. Figures are drawn with
+`matplotlib.figure.Figure`, not pyplot: no display is needed, and importing this module leaves the user's
+matplotlib backend (a notebook's, say) as it was.
 """
 
 from __future__ import annotations
@@ -15,9 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
+from matplotlib.figure import Figure
 
 # eval_return_mean is the first target's metric; further targets carry a suffix (training.DecisionTrainer)
 _RETURN_KEY = re.compile(r"^eval_return_mean(_target(\d+))?$")
@@ -109,8 +108,9 @@ def plot_training_curves(
     returns = [(label, return_series(records)) for label, records in runs]
     has_returns = any(series for _, series in returns)
 
-    fig, axes = plt.subplots(1, 2 if has_returns else 1, figsize=(11 if has_returns else 6, 4), squeeze=False)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig = Figure(figsize=(11 if has_returns else 6, 4))
+    axes = fig.subplots(1, 2 if has_returns else 1, squeeze=False)
+    colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     ax = axes[0, 0]
     for r, (label, records) in enumerate(runs):
         color = colors[r % len(colors)]
@@ -157,5 +157,4 @@ def plot_training_curves(
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
-    plt.close(fig)
     return out

@@ -24,15 +24,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure  # not pyplot: importing this module leaves the user's backend alone
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
-import numpy as np  # noqa: E402
-
-from .envs.specs import get_spec, normalized_score, seed_normalized_score  # noqa: E402
-from .evaluation_cli import EVALUATE_FORMAT  # noqa: E402
-from .plots import plot_training_curves  # noqa: E402
+from .envs.specs import get_spec, normalized_score, seed_normalized_score
+from .evaluation_cli import EVALUATE_FORMAT
+from .plots import plot_training_curves
 
 MODEL_NAMES = {"s4dm": "S4DM", "dt": "DT", "bc": "BC"}
 _CONFIG_KINDS = {"s4_decision": "s4dm", "decision_transformer": "dt", "behavior_cloning": "bc"}
@@ -348,7 +345,8 @@ def fetch_tables(groups: Sequence[Group]) -> str:
 def plot_returns(groups: Sequence[Group], out_png: str | Path, title: str | None = None) -> Path:
     """Mean return against the training step with ± s.e. bands, one line per group (seed 000 Figures 1-2:
     S4DM high, S4DM low, DT, BC). Returns the PNG's path."""
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
     for g in groups:
         steps = [it.step for it in g.iterations]
         mean = np.array([it.return_mean for it in g.iterations])
@@ -364,7 +362,6 @@ def plot_returns(groups: Sequence[Group], out_png: str | Path, title: str | None
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
-    plt.close(fig)
     return out
 
 

@@ -7,6 +7,7 @@ import argparse
 import json
 import math
 import re
+import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -233,3 +234,21 @@ def test_mujoco_protocol_script_evaluates_every_checkpoint_and_reports(runs, tmp
         for step in (5, 10):
             assert f"{run}/checkpoint-{step}" in text
     assert report.exists() and "Table 1" in report.read_text()
+
+
+def test_importing_and_plotting_leave_the_matplotlib_backend_alone(tmp_path):
+    """A notebook's backend stays: neither importing the report / plots / hub modules nor drawing a plot
+    switches matplotlib to Agg."""
+    log = tmp_path / "log.jsonl"
+    log.write_text("\n".join(json.dumps({"step": s, "loss": 1.0 / s}) for s in (1, 2, 3)) + "\n")
+    code = (
+        "import sys, matplotlib; matplotlib.use('svg')\n"
+        "import hf_s4dm.report, hf_s4dm.plots, hf_s4dm.hub\n"
+        "hf_s4dm.plots.plot_training_curves(sys.argv[1], sys.argv[2])\n"
+        "print(matplotlib.get_backend())"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(log), str(tmp_path / "c.png")], capture_output=True, text=True, check=True
+    ).stdout.split()
+    assert out[-1] == "svg"
+    assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
