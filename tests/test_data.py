@@ -119,6 +119,30 @@ def test_collect_writes_a_minari_dataset_that_from_minari_converts(hopper):
     np.testing.assert_allclose(ds.with_format("numpy")[2]["observations"][0], first, rtol=1e-6)
 
 
+def test_minari_normalized_score_of_a_collected_dataset_is_the_projects(hopper, fetch):
+    """Datasets written here carry Minari's reference scores: minari.get_normalized_score (a fraction) is the
+    project's D4RL-normalised score / 100 for MuJoCo; Fetch gets the spec's targets of the recorded (sparse)
+    reward; both state pip requirements that the installed packages meet."""
+    import warnings
+
+    from hf_s4dm.envs.specs import get_spec, normalized_score
+
+    returns = np.array([ep.rewards.sum() for ep in hopper.iterate_episodes()])
+    assert hopper.storage.metadata["ref_min_score"] == get_spec("Hopper-v5").ref_random_score
+    np.testing.assert_allclose(
+        100 * minari.get_normalized_score(hopper, returns), normalized_score("Hopper-v5", returns), rtol=1e-12
+    )
+    sparse = get_spec("FetchPush-v4", "sparse").target_returns
+    meta = fetch.storage.metadata
+    assert (meta["ref_min_score"], meta["ref_max_score"]) == (min(sparse), max(sparse))
+    assert minari.get_normalized_score(fetch, np.array([max(sparse)])) == pytest.approx([1.0])
+    assert {r.split("~=")[0] for r in hopper.storage.metadata["requirements"]} == {"gymnasium", "mujoco"}
+    assert "gymnasium-robotics" in {r.split("~=")[0] for r in meta["requirements"]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # Minari warns when an installed package misses a requirement
+        fetch.recover_environment().close()
+
+
 def test_fetch_dicts_are_flattened_and_rewards_relabelled(fetch):
     raw = list(fetch.iterate_episodes())
     dense = from_minari(fetch, reward_type="dense", progress=False)

@@ -7,11 +7,15 @@ its dict) and handed to Minari, which writes the dataset and its metadata. The r
 
 Per episode the seed and the acting policy's name (for a `MixturePolicy`, the component drawn for that
 episode) go into Minari's episode metadata, so a 90/10 random/expert dataset knows which episodes are expert.
+As Minari's own datasets, the dataset carries `ref_min_score` / `ref_max_score` (D4RL's references for MuJoCo,
+the env spec's for the others; see `envs.specs.minari_reference_scores`), so `minari.get_normalized_score`
+works on it, and the pip `requirements` that rebuild its environment.
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata
 import io
 import warnings
 from collections.abc import Callable, Mapping
@@ -26,6 +30,7 @@ from minari.storage import get_dataset_path
 from tqdm.auto import tqdm
 
 from ..envs.policies import MixturePolicy, Policy, RandomPolicy
+from ..envs.specs import get_spec, minari_reference_scores
 
 PolicyFactory = Callable[[gym.Env, "int | None"], Policy]
 
@@ -128,6 +133,31 @@ def _check_arguments(dataset_id: str, n_episodes: int, max_episode_steps: int | 
         )
 
 
+def _requirement(package: str) -> str:
+    """`package~=<installed version>` (pip's compatible release), as Minari's datasets state theirs."""
+    return f"{package}~={importlib.metadata.version(package)}"
+
+
+def dataset_references(env: gym.Env) -> dict[str, Any]:
+    """The Minari metadata that `collect` adds for `env`: `ref_min_score` / `ref_max_score` (when the env has
+    a spec here) and `requirements` (the packages that build the env again: gymnasium, mujoco,
+    gymnasium-robotics for Fetch, hf-s4dm for its own long-horizon envs)."""
+    out: dict[str, Any] = {}
+    requirements = ["gymnasium"]
+    try:
+        spec = get_spec(env.spec.id)
+    except ValueError:  # an env without a spec here: no reference scores
+        spec = None
+    if spec is not None:
+        reward_type = getattr(env.unwrapped, "reward_type", None) if spec.family == "fetch" else None
+        out["ref_min_score"], out["ref_max_score"] = minari_reference_scores(spec.env_id, reward_type)
+        requirements += {"mujoco": ["mujoco"], "fetch": ["mujoco", "gymnasium-robotics"], "synthetic": ["hf-s4dm"]}[
+            spec.family
+        ]
+    out["requirements"] = [_requirement(p) for p in requirements]
+    return out
+
+
 def _check_action(action: Any, space: gym.Space, policy: Policy, env_id: str) -> np.ndarray:
     action = np.asarray(action, dtype=getattr(space, "dtype", None))
     if action.shape != space.shape:
@@ -219,6 +249,9 @@ def collect(
             description=description
             or f"{n_episodes} episodes of {env_id} by policy {policy.name!r} (seed {seed})",
             data_format="arrow",  # minari's default (hdf5) needs h5py, which is not a dependency
+            # reference scores given, not measured by Minari: no episodes are averaged for them
+            num_episodes_average_score=0,
+            **dataset_references(env),
         )
     # Episode metadata: which policy acted (mixtures draw one component per episode).
     dataset.storage.update_episode_metadata([{"policy": name} for name in policy_names], range(n_episodes))

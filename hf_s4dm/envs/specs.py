@@ -222,6 +222,22 @@ def _normalize(
     return float(score) if score.ndim == 0 else score
 
 
+def minari_reference_scores(
+    env_id: str, reward_type: Literal["dense", "sparse"] | None = None
+) -> tuple[float, float]:
+    """(ref_min_score, ref_max_score) for a Minari dataset of `env_id`, so that `minari.get_normalized_score`
+    works on the datasets this package writes: D4RL's random and expert returns for MuJoCo (100 × Minari's
+    score is then `normalized_score`); for the others, which have no published reference returns, the spec's
+    low and high target returns (Fetch: those of the recorded `reward_type`). Raises ValueError for an
+    unknown env id.
+    """
+    spec = get_spec(env_id, reward_type)
+    if spec.ref_random_score is not None and spec.ref_expert_score is not None:
+        return spec.ref_random_score, spec.ref_expert_score
+    low, high = spec.target_return_low, spec.target_return_high
+    return min(low, high), max(low, high)
+
+
 def normalized_score(env_id: str, returns: float | np.ndarray) -> float | np.ndarray:
     """D4RL normalised score 100·(R − R_random)/(R_expert − R_random) with the D4RL reference returns.
 
