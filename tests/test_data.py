@@ -143,6 +143,27 @@ def test_minari_normalized_score_of_a_collected_dataset_is_the_projects(hopper, 
         fetch.recover_environment().close()
 
 
+def test_a_remote_minari_id_is_downloaded_online_and_named_offline(minari_root, monkeypatch):
+    """Not on this machine: offline, the error says to run `minari download ID`; online, Minari's download is
+    tried (here its hub listing, the HTTP layer, answers that the remote has no such dataset)."""
+    import huggingface_hub.constants
+    from huggingface_hub import HfApi
+
+    with pytest.raises(FileNotFoundError, match="offline mode.*`minari download mujoco/hopper/medium-v0`"):
+        from_minari("mujoco/hopper/medium-v0", progress=False)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
+    asked = []
+
+    def list_datasets(self, *, author=None, dataset_name=None, **kwargs):
+        asked.append((author, dataset_name))
+        return iter([])
+
+    monkeypatch.setattr(HfApi, "list_datasets", list_datasets)
+    with pytest.raises(FileNotFoundError, match="downloading it from Minari's remote failed.*Couldn't find any"):
+        from_minari("mujoco/hopper/medium-v0", progress=False)
+    assert asked == [("farama-minari", "mujoco")]
+
+
 def test_fetch_dicts_are_flattened_and_rewards_relabelled(fetch):
     raw = list(fetch.iterate_episodes())
     dense = from_minari(fetch, reward_type="dense", progress=False)

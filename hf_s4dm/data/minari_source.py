@@ -22,9 +22,12 @@ from .episodes import episodes_to_dataset
 
 
 def open_minari(dataset_or_id: str | os.PathLike | minari.MinariDataset) -> minari.MinariDataset:
-    """A local Minari dataset from an id (under MINARI_DATASETS_PATH), a dataset folder, or as given.
+    """A Minari dataset from an id (under MINARI_DATASETS_PATH), a dataset folder, or as given.
 
-    Raises FileNotFoundError naming the id, where Minari looked, and the datasets it has.
+    An id that is not on this machine (e.g. `mujoco/hopper/medium-v0`) is downloaded with
+    `minari.load_dataset(id, download=True)` when the hub is online. Raises FileNotFoundError naming the id,
+    where Minari looked, the datasets it has, and what to do (offline: `minari download ID` on a connected
+    machine).
     """
     if isinstance(dataset_or_id, minari.MinariDataset):
         return dataset_or_id
@@ -36,14 +39,47 @@ def open_minari(dataset_or_id: str | os.PathLike | minari.MinariDataset) -> mina
     for data_path in (path / "data", path):
         if (data_path / "metadata.json").is_file():
             return minari.MinariDataset(data_path)
+    dataset_id = str(dataset_or_id)
     try:
-        return minari.load_dataset(str(dataset_or_id))  # local only: tests and CI have no hub
-    except FileNotFoundError as err:
-        local = sorted(minari.list_local_datasets())
+        return minari.load_dataset(dataset_id)
+    except FileNotFoundError:
+        pass
+    local = sorted(minari.list_local_datasets())
+    where = (
+        f"Minari dataset {dataset_id!r} not found locally (not at {minari.storage.get_dataset_path(dataset_id)}, "
+        f"under MINARI_DATASETS_PATH; local datasets: {', '.join(local) or 'none'})"
+    )
+    if not _is_minari_id(dataset_id):
         raise FileNotFoundError(
-            f"Minari dataset {str(dataset_or_id)!r} not found locally ({err}). Local datasets: {local or 'none'}. "
+            f"{where}, and {dataset_id!r} is not a Minari id ('namespace/env/name-vN') to download. "
             "Collect one with `hf-s4dm collect`, or set MINARI_DATASETS_PATH to where it lives."
         ) from None
+    from huggingface_hub import is_offline_mode
+
+    if is_offline_mode():
+        raise FileNotFoundError(
+            f"{where}, and the hub is in offline mode (HF_HUB_OFFLINE), so it cannot be downloaded here. On a "
+            f"connected machine run `minari download {dataset_id}` and copy the dataset folder into "
+            "MINARI_DATASETS_PATH here; or make one locally with `hf-s4dm collect` / `hf-s4dm data build`."
+        ) from None
+    try:
+        return minari.load_dataset(dataset_id, download=True)  # Minari's remote (its hub organisation)
+    except Exception as err:  # noqa: BLE001 - no network, unknown id, incompatible version: all end here
+        raise FileNotFoundError(
+            f"{where}, and downloading it from Minari's remote failed ({type(err).__name__}: {err}). Check the "
+            f"id and the network, or run `minari download {dataset_id}` on a connected machine and copy the "
+            "dataset folder into MINARI_DATASETS_PATH here; or collect one with `hf-s4dm collect`."
+        ) from None
+
+
+def _is_minari_id(dataset_id: str) -> bool:
+    from minari.dataset.minari_dataset import parse_dataset_id
+
+    try:
+        parse_dataset_id(dataset_id)
+    except Exception:  # noqa: BLE001 - minari raises ValueError or TypeError for a malformed id
+        return False
+    return not Path(dataset_id).is_absolute()
 
 
 def _flat_observations(space: gym.Space, observations, where: str) -> dict[str, np.ndarray]:
