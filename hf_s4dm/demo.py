@@ -12,9 +12,19 @@ from tqdm.auto import tqdm
 
 
 def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mode: str = "dplr") -> dict:
-    """One episode; returns steps, episode return and mean milliseconds per `step` call."""
+    """One episode; returns steps, episode return and mean milliseconds per `step` call. Raises ValueError for
+    an env id that is not a MuJoCo locomotion env or a `max_steps` below 1."""
     from . import S4DecisionConfig, S4DecisionModel
+    from .envs.specs import get_spec
 
+    spec = get_spec(env_id)  # unknown id -> ValueError listing the known ones
+    if spec.family != "mujoco":
+        raise ValueError(
+            f"--env {env_id}: the demo drives the MuJoCo locomotion envs (Hopper-v5, HalfCheetah-v5, Walker2d-v5)"
+        )
+    if max_steps < 1:
+        raise ValueError(f"--max-steps must be at least 1, got {max_steps}")
+    env_id = spec.env_id
     env = gym.make(env_id, max_episode_steps=max_steps)
     state_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     torch.manual_seed(seed)

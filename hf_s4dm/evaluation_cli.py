@@ -251,20 +251,17 @@ def _context(value: str) -> str | int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    try:
-        doc = evaluate_checkpoints(
-            args.checkpoints,
-            n_episodes=args.episodes,
-            targets=args.targets,
-            seed=args.seed,
-            context=args.context,
-            max_episode_steps=args.max_episode_steps,
-            env_id=args.env_id,
-            out=args.out,
-            progress=not args.no_progress,
-        )
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"hf-s4dm evaluate: {e}") from None
+    doc = evaluate_checkpoints(
+        args.checkpoints,
+        n_episodes=args.episodes,
+        targets=args.targets,
+        seed=args.seed,
+        context=args.context,
+        max_episode_steps=args.max_episode_steps,
+        env_id=args.env_id,
+        out=args.out,
+        progress=not args.no_progress,
+    )
     for r in doc["results"]:
         agg = r["aggregates"]
         extra = "".join(
@@ -284,10 +281,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from .report import write_report
 
-    try:
-        path = write_report(args.runs, args.out)
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"hf-s4dm report: {e}") from None
+    path = write_report(args.runs, args.out)
     print(f"wrote {path} and its plots")
     return 0
 

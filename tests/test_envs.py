@@ -244,5 +244,6 @@ def test_cli_envs_and_experts(capsys):
     assert main(["experts", "--env", "reach", "--episodes", "2"]) == 0
     out = capsys.readouterr().out
     assert "FetchReach-v4" in out and "100.0%" in out
-    with pytest.raises(SystemExit, match="unknown environment"):
+    with pytest.raises(SystemExit) as exit_:
         main(["experts", "--env", "nope"])
+    assert exit_.value.code == 2 and "hf-s4dm experts: unknown environment 'nope'" in capsys.readouterr().err

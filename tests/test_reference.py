@@ -232,5 +232,7 @@ def test_data_table_cli_prints_the_statistics(minari_dir, capsys):
     reached = np.mean([-max(r) < 0.05 for r in episodes["rewards"]])
     assert cells[6] == f"{100 * reached:.0f} %"
     assert "dense reward" in out
-    with pytest.raises(SystemExit, match="hf-s4dm data table: unknown reference dataset 'nope'"):
+    with pytest.raises(SystemExit) as exit_:
         cli_main(["data", "table", "nope", "--quiet"])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.startswith("hf-s4dm data table: unknown reference dataset 'nope'")

@@ -77,10 +77,7 @@ def _build(args: argparse.Namespace) -> int:
     from .reference import build_reference_dataset, get_reference
     from .summary import summarize
 
-    try:
-        dataset = build_reference_dataset(args.name, size=args.size, seed=args.seed, progress=not args.quiet)
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"hf-s4dm data build: {e}") from None
+    dataset = build_reference_dataset(args.name, size=args.size, seed=args.seed, progress=not args.quiet)
     print(
         f"Minari dataset {dataset.spec.dataset_id} ({dataset.total_episodes} episodes, "
         f"{dataset.total_steps} steps) at {dataset.spec.data_path}"
@@ -167,10 +164,7 @@ def _table(args: argparse.Namespace) -> int:
             print(f"skipped (no behaviour-policy weights): {', '.join(skipped)}", file=sys.stderr)
     rows = []
     for name in names:
-        try:
-            rows.append(reference_statistics(name, size=args.size, seed=args.seed, progress=not args.quiet))
-        except (ValueError, FileNotFoundError) as e:
-            raise SystemExit(f"hf-s4dm data table: {e}") from None
+        rows.append(reference_statistics(name, size=args.size, seed=args.seed, progress=not args.quiet))
     print(format_table(rows, markdown=args.markdown))
     return 0
 

@@ -57,15 +57,12 @@ def _envs(args: argparse.Namespace) -> int:
 def _experts(args: argparse.Namespace) -> int:
     from .experts import expert_env_ids, rollout_expert
 
-    try:
-        env_ids = [get_spec(e).env_id for e in args.env] if args.env else expert_env_ids()
-    except ValueError as e:
-        raise SystemExit(f"hf-s4dm experts: {e}") from None
+    env_ids = [get_spec(e).env_id for e in args.env] if args.env else expert_env_ids()
     missing = [e for e in env_ids if e not in expert_env_ids()]
     if missing:
-        raise SystemExit(f"hf-s4dm experts: no scripted expert for {missing}; choose from {expert_env_ids()}")
+        raise ValueError(f"no scripted expert for {missing}; choose from {expert_env_ids()}")
     if args.episodes < 1:
-        raise SystemExit(f"hf-s4dm experts: --episodes must be at least 1, got {args.episodes}")
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     # One progress bar per env (over its episodes); the table follows once all are done.
     results = [rollout_expert(e, args.episodes, first_seed=args.first_seed, progress=True) for e in env_ids]
     last = args.first_seed + args.episodes - 1
@@ -82,11 +79,8 @@ def _behavior(args: argparse.Namespace) -> int:
     from .behavior import WEIGHTS_DIR, evaluate_behavior_policy
 
     if args.episodes < 1:
-        raise SystemExit(f"hf-s4dm behavior: --episodes must be at least 1, got {args.episodes}")
-    try:
-        env_ids = [get_spec(e).env_id for e in args.env] if args.env else None
-    except ValueError as e:
-        raise SystemExit(f"hf-s4dm behavior: {e}") from None
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    env_ids = [get_spec(e).env_id for e in args.env] if args.env else None
     if env_ids is None:
         env_ids = [s.env_id for s in all_specs() if s.family == "mujoco"]
     torch.set_num_threads(1)  # one tiny MLP call per step: threads only add synchronisation
