@@ -251,3 +251,24 @@ def test_evaluate_acts_with_weights_written_in_place(how):
             for p, q in zip(model.parameters(), other.parameters()):
                 p.data.copy_(q.data)
     assert [e.episode_return for e in evaluate(model, **kwargs).episodes] == expected
+
+
+def test_an_evaluation_during_training_shows_one_progress_bar(tmp_path, capsys):
+    """DecisionTrainer.evaluate: one bar for the whole evaluation (both targets), on the main process, over
+    targets x horizon steps; the per-rollout bars of `evaluate` do not appear."""
+    from transformers import TrainingArguments
+
+    from hf_s4dm.training import DecisionTrainer
+
+    model = BehaviorCloningModel(BehaviorCloningConfig(state_dim=11, act_dim=3, hidden_size=8, env_id="Hopper-v5"))
+    rollout_kwargs = dict(env_id="Hopper-v5", n_episodes=2, target_returns=[3600.0, 1800.0], seed=0,
+                          context="recurrent", max_episode_steps=15)  # fmt: skip
+    args = TrainingArguments(output_dir=str(tmp_path), report_to="none", use_cpu=True, disable_tqdm=False)
+    trainer = DecisionTrainer(model=model, args=args, rollout_kwargs=rollout_kwargs)
+    capsys.readouterr()
+    metrics = trainer.evaluate()
+    err = capsys.readouterr().err
+    assert metrics["eval_episodes"] == 2 and "eval_return_mean_target1" in metrics
+    bars = {line.split(":")[0].strip() for line in err.replace("\r", "\n").splitlines() if "%|" in line}
+    assert bars == {"rollouts at step 0"}, err  # one bar; the per-rollout ("eval bc Hopper-v5") bars stay off
+    assert "/30 [" in err  # its total: 2 targets x 15 steps
