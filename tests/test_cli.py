@@ -52,12 +52,17 @@ def test_every_subcommand_answers_a_mistake_in_one_line(argv, says, missing, tmp
     assert says in err
 
 
-def test_the_console_command_prints_one_line_and_its_version(tmp_path):
+def test_the_console_command_prints_one_line(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT), MINARI_DATASETS_PATH=str(tmp_path))
-    cmd = [sys.executable, "-m", "hf_s4dm.cli"]
-    proc = subprocess.run([*cmd, "collect", "Hoper-v5", "--quiet"], capture_output=True, text=True, env=env)
+    proc = subprocess.run([sys.executable, "-m", "hf_s4dm.cli", "collect", "Hoper-v5", "--quiet"],
+                          capture_output=True, text=True, env=env)  # fmt: skip
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
     assert proc.stderr.startswith("hf-s4dm collect: unknown environment 'Hoper-v5'")
-    proc = subprocess.run([*cmd, "--version"], capture_output=True, text=True, env=env)
-    assert proc.returncode == 0 and proc.stdout.startswith(f"hf-s4dm {hf_s4dm.__version__} (transformers ")
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.startswith(f"hf-s4dm {hf_s4dm.__version__} (transformers ")
