@@ -2,8 +2,9 @@
 
 Many episodes run at once in a `gymnasium.vector.SyncVectorEnv`, with one batched model call per environment
 step. Episode i is seeded `seed + i`. The target return is reduced by each reward (ρ' = ρ − r, seed 000).
-S4DM (and BC) act through their recurrent `step` over the whole episode (`context="recurrent"`); any model can
-act over a sliding window of its last K steps (`context=K`), which is how the Decision Transformer acts.
+S4DM (and BC) can act through their recurrent `step` over the whole episode (`context="recurrent"`); any model
+can act over a sliding window of its last K steps (`context=K`), which is how the Decision Transformer acts. By
+default each model acts with the context it was trained with (`auto_context`).
 
 Fetch success at a horizon H (seed 001, Table 2: H = 50 and 100) is "the achieved goal came within 0.05 of the
 desired goal at some step t < H", not "is within 0.05 at step H − 1". Seed 001 measures "trials which are able
@@ -215,6 +216,24 @@ class _WindowActor:
         return action
 
 
+def auto_context(config: Any, kind: str) -> str | int:
+    """The context a model acts with by default: the one it was trained with (`config.context_length`, written
+    by the collator; 0 = whole episodes).
+
+    S4DM trained on K-step segments acts over a K-step window, as the Decision Transformer does. Run as a
+    recurrence over the whole episode it would meet kernel lags it never trained on: on hopper-medium the same
+    checkpoint returned 839 recurrently and 1656 over its 20-step window (results/quality, "context"). S4DM
+    trained on whole episodes acts recurrently, in constant time per step. BC's `step` keeps its own window.
+    Checkpoints without the field: DT 20 steps, the others recurrent.
+    """
+    K = getattr(config, "context_length", None)
+    if kind == "dt":
+        return K or 20
+    if kind == "s4dm" and K:
+        return int(K)
+    return "recurrent"
+
+
 def evaluate(
     model: torch.nn.Module,
     env_id: str | None = None,
@@ -231,7 +250,7 @@ def evaluate(
     """Roll out `model` for `n_episodes` seeded episodes (seed + i) at once; returns the records and aggregates.
 
     `env_id` defaults to the checkpoint's `config.env_id`, `target_return` to its first `target_returns` entry or
-    the spec's high target. `context`: "auto" (recurrent for S4DM and BC, a 20-step window for DT),
+    the spec's high target. `context`: "auto" (the training context: see `auto_context`),
     "recurrent", or an int K for a K-step window. `num_threads` bounds torch's intra-op threads during the
     rollout (None: leave as is): per-step model calls work on tiny tensors, where thread synchronisation costs
     more than it saves, and the simulator runs on the main thread anyway. `env_fn` builds one copy of the
@@ -262,7 +281,7 @@ def evaluate(
             f"for {spec.env_id}), got {max_episode_steps!r}"
         )
     if context == "auto":
-        context = 20 if kind == "dt" else "recurrent"
+        context = auto_context(config, kind)
     if context == "recurrent" and kind == "dt":
         raise ValueError("evaluate: the Decision Transformer has no recurrent mode; use context=K (e.g. 20)")
     if context != "recurrent" and (not isinstance(context, int) or context < 1):

@@ -272,3 +272,21 @@ def test_an_evaluation_during_training_shows_one_progress_bar(tmp_path, capsys):
     bars = {line.split(":")[0].strip() for line in err.replace("\r", "\n").splitlines() if "%|" in line}
     assert bars == {"rollouts at step 0"}, err  # one bar; the per-rollout ("eval bc Hopper-v5") bars stay off
     assert "/30 [" in err  # its total: 2 targets x 15 steps
+
+
+def test_auto_context_is_the_training_context():
+    """S4DM trained on K-step segments (config.context_length = K, as the collator writes it) acts over a K-step
+    window by default, not as a whole-episode recurrence; trained on whole episodes (0) it acts recurrently."""
+    import torch
+
+    torch.manual_seed(0)
+    model = tiny_model("s4dm", "Hopper-v5")
+    kwargs = dict(n_episodes=2, target_return=3600, seed=3, progress=False)
+    window = [e.episode_return for e in evaluate(model, context=5, **kwargs).episodes]
+    recurrent = [e.episode_return for e in evaluate(model, context="recurrent", **kwargs).episodes]
+    assert window != recurrent
+    model.config.context_length = 5
+    auto = evaluate(model, **kwargs)
+    assert auto.context == "5" and [e.episode_return for e in auto.episodes] == window
+    model.config.context_length = 0
+    assert [e.episode_return for e in evaluate(model, **kwargs).episodes] == recurrent

@@ -216,7 +216,7 @@ class DecisionTrajectoryCollator:
         }
 
     def write_to_config(self, config: Any) -> Any:
-        """Write state_mean, state_std (with the +1e-6), return_scale and env_id into a model config.
+        """Write state_mean, state_std (with the +1e-6), return_scale, env_id and context_length into a config.
 
         Works for S4DecisionConfig, transformers.DecisionTransformerConfig and the BC config, so a checkpoint
         evaluates without its dataset. Returns the config. Raises ValueError when config.state_dim / act_dim
@@ -247,6 +247,8 @@ class DecisionTrajectoryCollator:
         config.state_std = [float(x) for x in self.state_std]
         config.return_scale = float(self.return_scale)
         config.env_id = self.env_id
+        # The training context in environment steps (0 = whole episodes): the evaluator acts with the same one.
+        config.context_length = int(self.context_length or 0)
         return config
 
 
