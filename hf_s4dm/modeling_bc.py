@@ -94,6 +94,16 @@ class BehaviorCloningModel(RemoteCodeMixin, PreTrainedModel):
                 f"BehaviorCloningModel: states must be (B, L, state_dim={cfg.state_dim}), got {got}"
             )
         B, L = states.shape[:2]
+        if B == 0 or L == 0:
+            raise ValueError(
+                f"BehaviorCloningModel.forward: empty input (batch B={B}, length L={L}); pass at least one "
+                "sequence of at least one step"
+            )
+        if states.dtype != self.dtype:
+            raise ValueError(
+                f"BehaviorCloningModel.forward: states is {states.dtype} but the model's weights are "
+                f"{self.dtype}; pass inputs of the model's dtype (states.to(model.dtype))"
+            )
         if attention_mask is not None:
             if tuple(attention_mask.shape) != (B, L):
                 raise ValueError(
@@ -131,6 +141,18 @@ class BehaviorCloningModel(RemoteCodeMixin, PreTrainedModel):
         if states.dim() != 2 or states.shape[-1] != cfg.state_dim:
             raise ValueError(
                 f"step: states must be (B, state_dim={cfg.state_dim}), got {tuple(states.shape)}"
+            )
+        if states.shape[0] == 0:
+            raise ValueError("step: empty batch (B=0); pass the states of at least one rollout")
+        if states.dtype != self.dtype:
+            raise ValueError(
+                f"BehaviorCloningModel.step: states is {states.dtype} but the model's weights are {self.dtype}; "
+                "pass inputs of the model's dtype (states.to(model.dtype))"
+            )
+        if cache is not None and cache.states.shape[0] != states.shape[0]:
+            raise ValueError(
+                f"step: the cache holds {cache.states.shape[0]} rollouts but this call has B={states.shape[0]}; "
+                "the batch of a rollout is fixed: start a new rollout with cache=None"
             )
         if cache is None:
             window = torch.zeros(

@@ -229,6 +229,44 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         for name, (tensor, shape) in expected.items():
             if tuple(tensor.shape) != shape:
                 raise ValueError(f"{name} must have shape {shape} to match states, got {tuple(tensor.shape)}")
+        if B == 0 or L == 0:
+            raise ValueError(
+                f"S4DecisionModel.forward: empty input (batch B={B}, length L={L}); pass at least one sequence of "
+                "at least one step"
+            )
+        self._check_dtypes_and_timesteps(
+            "forward", {"states": states, "actions": actions, "returns_to_go": returns_to_go}, timesteps
+        )
+
+    def _check_dtypes_and_timesteps(self, where: str, floats: dict, timesteps: torch.Tensor) -> None:
+        """The weights' precision, the inputs' dtype against it, and timesteps in [0, max_ep_len)."""
+        dtype = self.dtype
+        if dtype not in (torch.float32, torch.float64):
+            # The S4 kernel is built in complex arithmetic that half precisions lack, and the recurrent state
+            # needs its digits over long episodes; torch.autocast keeps the weights in float32 and works.
+            raise ValueError(
+                f"S4DecisionModel.{where}: the weights are {dtype}; S4DM runs in float32 or float64 (its S4 kernel "
+                "and recurrent state need the precision). Keep the weights in float32 (model.float()) and use "
+                "torch.autocast or --bf16 for mixed precision"
+            )
+        for name, tensor in floats.items():
+            if tensor is not None and tensor.dtype != dtype:
+                raise ValueError(
+                    f"S4DecisionModel.{where}: {name} is {tensor.dtype} but the model's weights are {dtype}; pass "
+                    f"{dtype} inputs (e.g. {name}.to(model.dtype)) or convert the model"
+                )
+        if timesteps.dtype.is_floating_point or timesteps.dtype.is_complex or timesteps.dtype == torch.bool:
+            raise ValueError(
+                f"S4DecisionModel.{where}: timesteps must be integers (torch.long), got {timesteps.dtype}"
+            )
+        bound = self.config.max_ep_len
+        if ((timesteps < 0) | (timesteps >= bound)).any():  # one check, one device sync
+            lo, hi = int(timesteps.min()), int(timesteps.max())
+            raise ValueError(
+                f"S4DecisionModel.{where}: timesteps must lie in [0, max_ep_len={bound}), got values in [{lo}, "
+                f"{hi}]; the timestep embedding has max_ep_len rows. Clip them (as the evaluator does at "
+                "max_ep_len - 1) or train with a larger max_ep_len"
+            )
 
     # ------------------------------------------------------------------ recurrent inference
     @torch.no_grad()
@@ -258,6 +296,17 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
             raise ValueError(
                 f"step: returns_to_go must be (B, 1) and timesteps (B,), got {tuple(returns_to_go.shape)} and "
                 f"{tuple(timesteps.shape)} for B={B}"
+            )
+        if B == 0:
+            raise ValueError("step: empty batch (B=0); pass the states of at least one rollout")
+        self._check_dtypes_and_timesteps(
+            "step", {"states": states, "returns_to_go": returns_to_go, "prev_actions": prev_actions}, timesteps
+        )
+        if cache is not None and cache.prev_timesteps is not None and cache.prev_timesteps.shape[0] != B:
+            raise ValueError(
+                f"step: the cache holds {cache.prev_timesteps.shape[0]} rollouts but this call has B={B}; the "
+                "batch of a rollout is fixed: start a new rollout with cache=None (finished episodes can keep "
+                "stepping with any input)"
             )
         if cache is None:
             if prev_actions is not None:

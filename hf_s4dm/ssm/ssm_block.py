@@ -101,8 +101,8 @@ class S4Block(nn.Module):
     def _step(
         self, x: torch.Tensor, state: torch.Tensor, last_only: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The unchecked hot path of `step` for a run x (B, c, H) float32 -> (y (B, c, H), or (B, 1, H) for the
-        last token only with `last_only`; new state)."""
+        """The unchecked hot path of `step` for a run x (B, c, H) float32 or float64 -> (y (B, c, H), or (B, 1, H)
+        for the last token only with `last_only`; new state)."""
         z = (
             F.layer_norm(x, self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps)
             if self.prenorm

@@ -135,8 +135,8 @@ class S4Layer(nn.Module):
     def _step(
         self, u: torch.Tensor, state: torch.Tensor, last_only: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The unchecked hot path of `step`: u (B, c, H), state (H, B, N/2) complex128 -> (y (B, c, H) float32,
-        or (B, 1, H) for the last token only with `last_only`; the state after the run)."""
+        """The unchecked hot path of `step`: u (B, c, H), state (H, B, N/2) complex128 -> (y (B, c, H) in u's
+        dtype, or (B, 1, H) for the last token only with `last_only`; the state after the run)."""
         if not self._runs.fresh(self):  # never set up, or changed mid-rollout through a visible in-place write
             self.setup_step()
         runs = self._runs.tensors

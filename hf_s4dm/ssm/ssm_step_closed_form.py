@@ -118,7 +118,7 @@ def build_closed_form(tr: Transition, c: int, last_only: bool = False) -> Closed
 def run_closed_form(
     cf: ClosedForm, u: torch.Tensor, state: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """u (B, c, H) float, state (H, B, M) complex128 -> (y (B, c_out, H) float32, state after the run).
+    """u (B, c, H) float, state (H, B, M) complex128 -> (y (B, c_out, H) in u's dtype, state after the run).
 
     The state is channel-major so that each channel's matrices meet its batch rows in one `bmm` without a
     copy. No argument checks: the public `S4Layer.step` checks shapes before calling this.
@@ -128,5 +128,5 @@ def run_closed_form(
     out = torch.bmm(torch.cat([xr, u.permute(2, 0, 1)], dim=-1), cf.M1)  # (H, B, c_out + r_c + c), float64
     inp = torch.bmm(out[..., cf.c_out :], cf.M2)  # (H, B, 2M) input and low-rank terms of the new state
     new = state * cf.dc + torch.view_as_complex(inp.view(H, B, -1, 2))  # (H, B, M)
-    y = out[..., : cf.c_out].permute(1, 2, 0).to(torch.float32, memory_format=torch.contiguous_format)
+    y = out[..., : cf.c_out].permute(1, 2, 0).to(u.dtype, memory_format=torch.contiguous_format)
     return y, new  # (B, c_out, H)
