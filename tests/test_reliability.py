@@ -6,11 +6,19 @@ Each test reproduces one way a user's work or results were lost or silently wron
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
+
+import datasets
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
 import hf_s4dm
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
+from hf_s4dm.data import collect, from_minari, load_episodes, make_policy
 
 # ------------------------------------------------------------------ the model: clear errors, float64 step
 
@@ -119,3 +127,77 @@ def test_step_batch_size_change_is_a_clear_error(model_type):
     with pytest.raises(ValueError, match=r"cache holds 2 rollouts but this call has B=3.*cache=None"):
         model.step(torch.randn(3, 3), torch.randn(3, 1), torch.ones(3, dtype=torch.long),
                    prev_actions=torch.zeros(3, 2), cache=cache)  # fmt: skip
+
+
+# ------------------------------------------------------------------ data: checked whole, clear messages
+
+DATASET = "test/hopper/reliability-v0"
+
+
+@pytest.fixture(scope="module")
+def minari_dir(tmp_path_factory):
+    """A real Minari dataset (written by Minari) of 8 random Hopper-v5 episodes, in its own datasets folder."""
+    path = tmp_path_factory.mktemp("minari")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    collect("Hopper-v5", "random", n_episodes=8, dataset_id=DATASET, seed=0, progress=False)
+    yield path
+    if old is None:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def test_minari_dataset_with_a_deleted_part_file_is_an_error_naming_it(minari_dir, tmp_path):
+    whole = from_minari(DATASET, progress=False)
+    assert len(whole) == 8 and whole["seed"] == list(range(8))
+    copy = tmp_path / "copy"
+    shutil.copytree(minari_dir / DATASET, copy)
+    missing = copy / "data" / "3" / "part-0.arrow"
+    missing.unlink()
+    with pytest.raises(FileNotFoundError, match=rf"episode 3 of 8: its data file \(part-\*\.arrow\) is missing from {copy}/data/3"):
+        from_minari(copy, progress=False)
+    with pytest.raises(FileNotFoundError, match="episode 3 of 8"):  # through the loader train.py uses
+        load_episodes(str(copy), progress=False)
+
+
+def test_minari_part_file_from_another_episode_is_an_error(minari_dir, tmp_path):
+    """Episode files that do not match their metadata (here episode 2's data under episode 5) are refused."""
+    copy = tmp_path / "copy"
+    shutil.copytree(minari_dir / DATASET, copy)
+    lengths = [json.loads((copy / "data" / str(i) / "metadata.json").read_text())["total_steps"] for i in range(8)]
+    a, b = next((i, j) for i in range(8) for j in range(8) if lengths[i] != lengths[j])
+    shutil.copy(copy / "data" / str(a) / "part-0.arrow", copy / "data" / str(b) / "part-0.arrow")
+    with pytest.raises(ValueError, match=rf"episode {b}: {lengths[a]} steps read but its metadata.json records {lengths[b]}"):
+        from_minari(copy, progress=False)
+
+
+def _saved(tmp_path, name, episodes) -> str:
+    datasets.Dataset.from_dict({k: [e[k] for e in episodes] for k in episodes[0]}).save_to_disk(tmp_path / name)
+    return str(tmp_path / name)
+
+
+def test_empty_episode_and_text_columns_are_named_not_called_ragged(minari_dir, tmp_path):
+    real = from_minari(DATASET, progress=False).select_columns(
+        ["observations", "actions", "rewards", "terminations", "truncations"]
+    )
+    ep = {k: np.asarray(v).tolist() for k, v in real.with_format("numpy")[0].items()}
+    empty = {k: [] for k in ep}
+    path = _saved(tmp_path, "empty", [ep, empty])
+    with pytest.raises(ValueError, match=r"empty: episode 1: empty episode \(0 steps\)"):
+        load_episodes(path, progress=False)
+    text = dict(ep, rewards=[str(r) for r in ep["rewards"]])
+    path = _saved(tmp_path, "text", [text])
+    with pytest.raises(ValueError, match=r"episode 0, field 'rewards': expected numbers, got str values"):
+        load_episodes(path, progress=False)
+
+
+def test_mixture_weights_must_sum_to_one():
+    env = gym.make("Hopper-v5")
+    with pytest.raises(ValueError, match=r"sum to 1, got 0\.5 \+ 0\.7 = 1\.2"):
+        make_policy("random:0.5,random:0.7", env, 0)
+    with pytest.raises(ValueError, match=r"give every component a weight"):
+        make_policy("random:0.5,random", env, 0)
+    assert make_policy("random:0.25,random:0.75", env, 0).weights.tolist() == [0.25, 0.75]
+    assert make_policy("random,random", env, 0).weights.tolist() == [0.5, 0.5]
+    env.close()

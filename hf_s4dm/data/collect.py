@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import importlib.metadata
 import io
+import math
 import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -82,10 +83,24 @@ def make_policy(spec: str, env: gym.Env, seed: int | None = None) -> Policy:
         if name not in _POLICIES:
             raise ValueError(f"unknown policy {name!r} in {spec!r}; known: {sorted(_POLICIES)}")
         try:
-            weights.append(float(weight) if weight else 1.0)
+            weights.append(float(weight) if weight else None)
         except ValueError:
             raise ValueError(f"policy spec {spec!r}: weight {weight!r} of {name!r} is not a number") from None
         names.append(name)
+    if len(parts) > 1:
+        given = [w for w in weights if w is not None]
+        if given and len(given) != len(weights):
+            raise ValueError(
+                f"policy spec {spec!r}: give every component a weight (e.g. 'random:0.9,expert:0.1'), or none "
+                "for equal shares"
+            )
+        if not given:
+            weights = [1.0 / len(weights)] * len(weights)
+        elif not all(math.isfinite(w) and w >= 0 for w in weights) or abs(sum(weights) - 1.0) > 1e-6:
+            raise ValueError(
+                f"policy spec {spec!r}: the weights are the shares of episodes each policy collects; they must be "
+                f"non-negative and sum to 1, got {' + '.join(f'{w:g}' for w in weights)} = {sum(weights):g}"
+            )
     policies = [_POLICIES[n](env, None if seed is None else seed + i) for i, n in enumerate(names)]
     if len(policies) == 1:
         return policies[0]

@@ -9,6 +9,7 @@ import datasets
 from ..envs.fetch import RewardType
 from .hub_source import LOCAL_BUILDERS, from_hub
 from .minari_source import from_minari
+from .validation import validate_episodes
 
 
 def load_episodes(
@@ -26,7 +27,10 @@ def load_episodes(
             raise ValueError(
                 f"{path_or_id}: reward_type applies to Minari datasets, this is a saved episode dataset"
             )
-        return datasets.load_from_disk(str(path))
+        dataset = datasets.load_from_disk(str(path))
+        # saved elsewhere, or by hand: checked whole here, as the Minari and hub readers check theirs
+        validate_episodes(dataset.with_format("numpy"), source=str(path))
+        return dataset
     if (path / "data" / "metadata.json").is_file() or (path / "metadata.json").is_file():
         return from_minari(path, reward_type=reward_type, progress=progress)
     if path.is_file() or path.suffix in LOCAL_BUILDERS:

@@ -102,6 +102,46 @@ def _flat_observations(space: gym.Space, observations, where: str) -> dict[str, 
     )
 
 
+def _is_whole(dataset: minari.MinariDataset, indices: list[int]) -> bool:
+    """True when `dataset` is the whole Minari dataset, not a view of some of its episodes."""
+    return indices == list(range(int(dataset.storage.metadata.get("total_episodes", len(indices)))))
+
+
+def _check_whole(dataset: minari.MinariDataset, indices: list[int], source: str) -> dict[int, dict]:
+    """Every listed episode's files exist, and a whole dataset lists every episode its metadata counts.
+
+    Returns the per-episode metadata by id. Raises FileNotFoundError naming the first missing file: Minari
+    itself reads what it finds and pairs it with the ids in order, so a lost part file silently gives one
+    episode fewer and shifts every later episode's seed and policy onto its neighbour.
+    """
+    storage = dataset.storage
+    data_path = Path(storage.data_path)
+    total = storage.metadata.get("total_episodes")
+    if indices == list(range(len(indices))) and total is not None and len(indices) != int(total):
+        raise ValueError(
+            f"{source}: {data_path / 'metadata.json'} records total_episodes={total} but {len(indices)} "
+            "episodes are listed; the dataset is incomplete: rebuild or re-download it"
+        )
+    if storage.metadata.get("data_format", "arrow") == "arrow":  # one folder per episode: data + metadata.json
+        for i in indices:
+            folder = data_path / str(i)
+            for want, found in (
+                ("its data file (part-*.arrow)", folder.is_dir() and any(folder.glob("part-*"))),
+                ("metadata.json", (folder / "metadata.json").is_file()),
+            ):
+                if not found:
+                    raise FileNotFoundError(
+                        f"{source}: episode {i} of {total}: {want} is missing from {folder}; the dataset is "
+                        "incomplete: rebuild or re-download it"
+                    )
+    meta = {}
+    for i, m in zip(indices, storage.get_episode_metadata(indices)):
+        if int(m.get("id", i)) != i:
+            raise ValueError(f"{source}: {data_path / str(i) / 'metadata.json'} records id {m['id']}, not {i}")
+        meta[i] = m
+    return meta
+
+
 def from_minari(
     dataset_or_id: str | os.PathLike | minari.MinariDataset,
     reward_type: RewardType | None = None,
@@ -126,10 +166,11 @@ def from_minari(
         raise ValueError(f"{source}: reward_type={reward_type!r} relabels goal-conditioned (Fetch) data only")
     if env_id is None and dataset.spec.env_spec is not None:
         env_id = dataset.spec.env_spec.id
-    indices = list(dataset.episode_indices)
-    meta = {m["id"]: m for m in dataset.storage.get_episode_metadata(indices)}
+    indices = [int(i) for i in dataset.episode_indices]
+    meta = _check_whole(dataset, indices, source)
 
     def rows():
+        n_read = steps_read = 0
         for episode in tqdm(
             dataset.iterate_episodes(indices),
             total=len(indices),
@@ -139,6 +180,15 @@ def from_minari(
             where = f"{source}: episode {episode.id}"
             flat = _flat_observations(space, episode.observations, where)
             n = len(episode.actions)
+            expected = meta[int(episode.id)].get("total_steps")
+            if expected is not None and n != expected:
+                # Minari pairs ids with the part files it finds, in order: a lost or extra file shifts them
+                raise ValueError(
+                    f"{where}: {n} steps read but its metadata.json records {expected}; the episode files of "
+                    f"{dataset.storage.data_path} do not match their metadata (a part file is missing, extra "
+                    "or from another dataset): rebuild or re-download the dataset"
+                )
+            n_read, steps_read = n_read + 1, steps_read + n
             if len(flat["observations"]) != n + 1:
                 raise ValueError(
                     f"{where}, field 'observations': {len(flat['observations'])} rows for {n} actions; a Minari "
@@ -161,6 +211,17 @@ def from_minari(
                 "seed": info.get("seed"),
                 "policy": info.get("policy") or dataset.storage.metadata.get("algorithm_name"),
             }
+        if n_read != len(indices):
+            raise ValueError(
+                f"{source}: {n_read} episodes read, {len(indices)} listed; {dataset.storage.data_path} is "
+                "incomplete: rebuild or re-download the dataset"
+            )
+        total = dataset.storage.metadata.get("total_steps")
+        if _is_whole(dataset, indices) and total is not None and steps_read != total:
+            raise ValueError(
+                f"{source}: {steps_read} steps read but its metadata.json records total_steps={total}; "
+                f"{dataset.storage.data_path} is incomplete or altered: rebuild or re-download the dataset"
+            )
 
     return episodes_to_dataset(
         rows(),

@@ -38,10 +38,28 @@ def _as_array(value: Any, rank: int, where: str, dtype: type) -> np.ndarray:
         arr = np.empty(len(value), dtype=object)
         arr[:] = [np.atleast_1d(np.asarray(row, dtype=object)) for row in value]
     if arr.dtype == object:
-        # Nested lists of different lengths come back from numpy/arrow as arrays of arrays.
-        lengths = sorted({len(np.atleast_1d(row)) for row in arr.reshape(-1)})
+        # Nested lists of different lengths come back from numpy/arrow as arrays of arrays; so do text and
+        # other non-numbers, which are not ragged and must not be called so.
+        rows = arr.reshape(-1)
+        values = [v for row in rows for v in np.atleast_1d(np.asarray(row, dtype=object)).reshape(-1)]
+        odd = [v for v in values if not isinstance(v, (int, float, bool, np.number, np.bool_))][:1]
+        if odd:
+            odd = odd[0]
+            raise ValueError(
+                f"{where}: expected numbers, got {type(odd).__name__} values (e.g. {odd!r}); convert the column "
+                "to numbers at its source"
+            )
+        lengths = sorted({len(np.atleast_1d(row)) for row in rows})
+        if len(lengths) > 1:
+            raise ValueError(
+                f"{where}: ragged steps (row sizes {lengths}); every step of a field must have the same size"
+            )
+        arr = np.array(rows.tolist(), dtype=np.float64).reshape(arr.shape + np.shape(rows[0]))
+    if arr.dtype.kind in "USO":
+        sample = str(arr.reshape(-1)[0]) if arr.size else ""
         raise ValueError(
-            f"{where}: ragged steps (row sizes {lengths}); every step of a field must have the same size"
+            f"{where}: expected numbers, got text (dtype {arr.dtype}, e.g. {sample!r}); convert the column to "
+            "numbers at its source"
         )
     if rank == 1 and arr.ndim == 2 and arr.shape[1] == 1:
         arr = arr[:, 0]  # (T, 1) rewards/dones as some sources store them
@@ -87,6 +105,13 @@ def validate_episode(
             f"{_where(source, index)}: missing field(s) {missing}; an episode needs {list(STEP_FIELDS)} "
             f"(it has {sorted(episode)})"
         )
+    for f in ("observations", "actions"):
+        try:
+            empty = episode[f] is not None and len(episode[f]) == 0
+        except TypeError:  # a scalar: `_as_array` names its shape
+            empty = False
+        if empty:
+            raise ValueError(f"{_where(source, index)}: empty episode (0 steps); remove it from the source")
     fields = {**STEP_FIELDS, **{f: r for f, r in GOAL_FIELDS.items() if episode.get(f) is not None}}
     out = {
         f: _as_array(episode[f], rank, _where(source, index, f), bool if f in BOOL_FIELDS else float)
