@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
 
 import datasets
 import gymnasium as gym
@@ -201,3 +203,46 @@ def test_mixture_weights_must_sum_to_one():
     assert make_policy("random:0.25,random:0.75", env, 0).weights.tolist() == [0.25, 0.75]
     assert make_policy("random,random", env, 0).weights.tolist() == [0.5, 0.5]
     env.close()
+
+
+# The same `hf-s4dm data build` run by two processes released at once (a file barrier), so that both find no
+# dataset and both set out to build it.
+_BUILD = """
+import sys, time, pathlib
+from hf_s4dm.cli import main
+go = pathlib.Path(sys.argv[1])
+print("ready", flush=True)
+while not go.exists():
+    time.sleep(0.002)
+sys.exit(main(["data", "build", "fetchreach-random", "--size", "6", "--quiet"]))
+"""
+
+
+def test_concurrent_data_builds_wait_for_one_another_and_reuse_the_dataset(tmp_path):
+    env = dict(os.environ, MINARI_DATASETS_PATH=str(tmp_path / "minari"), OMP_NUM_THREADS="1")
+    go = tmp_path / "go"
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _BUILD, str(go)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env)  # fmt: skip
+        for _ in range(2)
+    ]
+    for p in procs:
+        assert p.stdout.readline().strip() == "ready"
+    go.touch()
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, out + err[-3000:]
+    first = [line for line in outs[0][0].splitlines() if line.startswith("Minari dataset ")]
+    second = [line for line in outs[1][0].splitlines() if line.startswith("Minari dataset ")]
+    assert first and first == second  # both name the same dataset: 6 episodes, 300 steps
+    assert "(6 episodes, 300 steps)" in first[0]
+    dataset_id = first[0].split()[2]
+    os.environ["MINARI_DATASETS_PATH"], old = str(tmp_path / "minari"), os.environ.get("MINARI_DATASETS_PATH")
+    try:
+        episodes = from_minari(dataset_id, progress=False)  # whole and intact
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH")
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+    assert len(episodes) == 6 and episodes["seed"] == list(range(6))

@@ -55,6 +55,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import shlex
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -65,11 +66,14 @@ import gymnasium as gym
 import minari
 import numpy as np
 import torch
+from filelock import FileLock, Timeout
 from minari.storage import get_dataset_path
 from safetensors import safe_open
 
 from ..envs.policies import Policy, RandomPolicy
 from .collect import collect, make_policy, make_recording_env, register_policy
+
+logger = logging.getLogger(__name__)
 
 # Bump when a recipe changes: it enters every dataset id's hash, so old caches are not reused.
 RECIPE_VERSION = 1
@@ -430,6 +434,24 @@ def _episodes_for_steps(env: gym.Env, policy: Policy, seed: int, steps: int, pro
     return episode
 
 
+@contextlib.contextmanager
+def _one_build_at_a_time(dataset_id: str, path: Path) -> Iterator[None]:
+    """Holds the build lock of `dataset_id`: a second build of the same recipe (another shell, another rank,
+    train.py's default dataset) waits here for the first, then opens what it wrote instead of failing on it.
+    The lock file sits beside the dataset folder, hidden from Minari's listing."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(path.parent / f".{path.name}.lock"))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        logger.warning("%s is being built by another process (lock %s); waiting for it", dataset_id, lock.lock_file)
+        lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
+
+
 def build_reference_dataset(
     name: str,
     size: str | int = "small",
@@ -448,6 +470,25 @@ def build_reference_dataset(
     entry = get_reference(name)
     dataset_id = reference_dataset_id(name, size, seed, max_episode_steps, weights_dir)
     _, episodes, steps = _resolve_size(entry, size)
+    path = get_dataset_path(dataset_id)
+    with _one_build_at_a_time(dataset_id, path):
+        return _open_or_build(
+            entry, name, dataset_id, size, seed, episodes, steps, max_episode_steps, weights_dir, progress
+        )
+
+
+def _open_or_build(
+    entry: ReferenceDataset,
+    name: str,
+    dataset_id: str,
+    size: str | int,
+    seed: int,
+    episodes: int | None,
+    steps: int | None,
+    max_episode_steps: int | None,
+    weights_dir: str | Path | None,
+    progress: bool,
+) -> minari.MinariDataset:
     path = get_dataset_path(dataset_id)
     if (path / "data" / "metadata.json").is_file():
         try:
