@@ -14,6 +14,7 @@ success at 50 and at 100 two readings of one 100-step rollout, with success_50 <
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -28,13 +29,18 @@ from tqdm.auto import tqdm
 from .envs.make import make_env
 from .envs.specs import get_spec, normalized_score, seed_normalized_score
 
+logger = logging.getLogger(__name__)
+
 # Fetch success is reported at these horizons (seed 001, Table 2) whenever the rollout ran at least that long.
 SUCCESS_HORIZONS = (50, 100)
 
 
 @dataclass
 class EpisodeRecord:
-    """One evaluation episode: its seed, return, length, success (Fetch) and a fault, if the env failed."""
+    """One evaluation episode: its seed, return, length, success (Fetch) and a fault, if it could not be played
+    to its end: "env error: ..." (reset or step raised, or returned something malformed), "unstable
+    simulation: ..." (the simulator's state or reward went non-finite after a finite action) or "model: ..."
+    (the model's action was non-finite). A faulted episode's return counts in no aggregate."""
 
     seed: int
     episode_return: float = 0.0
@@ -57,28 +63,42 @@ class EvaluationResult:
     max_episode_steps: int | None = None  # the rollout horizon; None: the spec's
 
     @property
+    def played(self) -> list[EpisodeRecord]:
+        """The episodes that ran to their end without a fault: the only ones any aggregate counts."""
+        return [e for e in self.episodes if e.fault is None]
+
+    @property
     def returns(self) -> np.ndarray:
-        return np.array([e.episode_return for e in self.episodes], dtype=np.float64)
+        """Returns of the played episodes (faulted ones excluded)."""
+        return np.array([e.episode_return for e in self.played], dtype=np.float64)
+
+    def fault_counts(self) -> dict[str, int]:
+        """How many episodes faulted for each reason."""
+        counts: dict[str, int] = {}
+        for e in self.episodes:
+            if e.fault is not None:
+                counts[e.fault] = counts.get(e.fault, 0) + 1
+        return counts
 
     def success_rate(self, horizon: int | None = None) -> float | None:
         """Fraction of episodes within 0.05 of the goal at some step t < `horizon` (seed 001's success at 50
         and 100 steps), or at the episode's last step (`horizon=None`). None for environments without success.
         """
-        if not self.episodes or self.episodes[0].success is None:
+        played = self.played
+        if not played or played[0].success is None:
             return None
         if horizon is None:
-            return float(np.mean([bool(e.success) for e in self.episodes]))
+            return float(np.mean([bool(e.success) for e in played]))
         return float(
-            np.mean(
-                [e.first_success_step is not None and e.first_success_step < horizon for e in self.episodes]
-            )
+            np.mean([e.first_success_step is not None and e.first_success_step < horizon for e in played])
         )
 
     def aggregates(self) -> dict[str, float | None]:
-        """Episode count, return mean / std / s.e., mean length, fault count; for MuJoCo the D4RL-normalised
-        score (mean and s.e.) and the seed-expert-normalised score; for Fetch and the synthetic long-horizon envs the
-        final-step success rate; for Fetch also
-        `success_rate_50` / `success_rate_100` for each horizon the rollout reached."""
+        """Episode count (`episodes`: played to the end; `faults`: could not be, see `EpisodeRecord`), and over
+        the played episodes only: return mean / std / s.e., mean length; for MuJoCo the D4RL-normalised score
+        (mean and s.e.) and the seed-expert-normalised score; for Fetch and the synthetic long-horizon envs the
+        final-step success rate; for Fetch also `success_rate_50` / `success_rate_100` for each horizon the
+        rollout reached."""
         r = self.returns
         n = len(r)
         std = float(r.std(ddof=1)) if n > 1 else 0.0
@@ -88,8 +108,8 @@ class EvaluationResult:
             "return_mean": float(r.mean()) if n else math.nan,
             "return_std": std,
             "return_sem": std / math.sqrt(n) if n > 1 else 0.0,
-            "length_mean": float(np.mean([e.length for e in self.episodes])) if n else math.nan,
-            "faults": sum(e.fault is not None for e in self.episodes),
+            "length_mean": float(np.mean([e.length for e in self.played])) if n else math.nan,
+            "faults": len(self.episodes) - n,
         }
         if spec.ref_expert_score is not None and n:
             scores = normalized_score(self.env_id, r)
@@ -119,33 +139,103 @@ class EvaluationResult:
 
 
 class FaultTolerantEnv(gym.Wrapper):
-    """Ends the episode instead of the evaluation when the simulator raises or goes unstable (non-finite state):
-    the step returns terminated=True with `info["fault"]` describing what happened."""
+    """Ends the episode, not the evaluation, when it cannot go on, with `info["fault"]` saying why:
+
+    - "env error: ...": `reset` or `step` raised, or returned an observation of the wrong shape or a reward that
+      is not a number;
+    - "unstable simulation: ...": the state or reward went non-finite after a finite action (the simulator's
+      fault);
+    - "model: ...": the action to take is non-finite (the model's fault; the simulator is not stepped).
+
+    After a fault the episode is over: `step` returns terminated=True and the fault until the next `reset`.
+    """
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
         self._last_obs = None
+        self._fault: str | None = None
+
+    def _placeholder(self) -> np.ndarray:
+        # a vector env needs an observation of the right shape from every copy, even a broken one
+        if self._last_obs is not None:
+            return self._last_obs
+        return np.zeros(self.observation_space.shape, dtype=self.observation_space.dtype)
+
+    def _malformed(self, obs: Any) -> str | None:
+        """What is wrong with the form of a Box observation (not numbers, wrong shape), or None."""
+        if not isinstance(self.observation_space, gym.spaces.Box):
+            return None
+        try:
+            shape = np.asarray(obs, dtype=np.float64).shape
+        except (TypeError, ValueError):
+            return f"observation is not numeric ({type(obs).__name__})"
+        if shape != self.observation_space.shape:
+            return f"observation has shape {shape}, the observation space {self.observation_space.shape}"
+        return None
 
     def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
+        self._fault, self._last_obs = None, None
+        try:
+            obs, info = self.env.reset(**kwargs)
+        except Exception as exc:  # noqa: BLE001 - a failing reset ends this episode only
+            self._fault = f"env error: reset raised {type(exc).__name__}: {exc}"
+        else:
+            bad = self._malformed(obs)
+            if bad is None and isinstance(self.observation_space, gym.spaces.Box) and not np.all(np.isfinite(obs)):
+                bad = "observation is non-finite"
+            self._fault = None if bad is None else f"env error: reset returned an {bad}"
+        if self._fault is not None:
+            return self._placeholder(), {"fault": self._fault}
         self._last_obs = obs
         return obs, info
 
     def step(self, action):
+        if self._fault is not None:  # the episode already ended with a fault
+            return self._placeholder(), 0.0, True, False, {"fault": self._fault}
+        if not np.all(np.isfinite(action)):
+            self._fault = "model: non-finite action (NaN or inf)"
+            return self._placeholder(), 0.0, True, False, {"fault": self._fault}
         try:
             obs, reward, terminated, truncated, info = self.env.step(action)
         except Exception as exc:  # noqa: BLE001 - any simulator failure ends this episode only
-            return self._last_obs, 0.0, True, False, {"fault": f"{type(exc).__name__}: {exc}"}
-        if not np.all(np.isfinite(obs)) or not np.isfinite(reward):
-            return (
-                self._last_obs,
-                0.0,
-                True,
-                False,
-                {"fault": "unstable simulation: non-finite state or reward"},
-            )
+            self._fault = f"env error: step raised {type(exc).__name__}: {exc}"
+            return self._placeholder(), 0.0, True, False, {"fault": self._fault}
+        bad = self._malformed(obs)
+        if bad is not None:
+            self._fault = f"env error: step returned an {bad}"
+        elif np.ndim(reward) != 0 or np.asarray(reward).dtype.kind not in "iuf":
+            self._fault = f"env error: step returned reward {reward!r}, not a number"
+        elif not np.isfinite(reward) or (
+            isinstance(self.observation_space, gym.spaces.Box) and not np.all(np.isfinite(obs))
+        ):
+            self._fault = "unstable simulation: non-finite state or reward after a finite action"
+        if self._fault is not None:
+            return self._placeholder(), 0.0, True, False, {"fault": self._fault}
         self._last_obs = obs
         return obs, reward, terminated, truncated, info
+
+
+def check_finite_parameters(model: torch.nn.Module, where: str = "evaluate") -> None:
+    """Raises ValueError naming the first parameter or buffer holding NaN or inf: such a model has diverged or
+    its checkpoint is corrupt, and any number it produced would not mean anything."""
+    tensors = list(model.named_parameters()) + list(model.named_buffers())
+    floats = [(n, t) for n, t in tensors if t.is_floating_point() or t.is_complex()]
+    if not floats:
+        return
+    with torch.no_grad():
+        finite = torch.stack([torch.isfinite(t).all() for _, t in floats])  # one device sync for all of them
+    if bool(finite.all()):
+        return
+    name, tensor = floats[int((~finite).nonzero()[0, 0])]
+    bad = int((~torch.isfinite(tensor)).sum())
+    raise ValueError(
+        f"{where}: the model's {name} holds {bad} NaN or inf value(s) of {tensor.numel()}; the model diverged or "
+        "its checkpoint is corrupt. Evaluate an earlier checkpoint (checkpoint-* of its run)"
+    )
+
+
+class EvaluationFaulted(RuntimeError):
+    """Every episode of an evaluation faulted: there is no return to report."""
 
 
 def model_kind(model: torch.nn.Module) -> str:
@@ -275,6 +365,7 @@ def evaluate(
     reward_type = reward_type or spec.reward_type or "dense"
     env_kwargs = {"reward_type": reward_type} if spec.family == "fetch" else {}
 
+    check_finite_parameters(model)
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -297,9 +388,12 @@ def evaluate(
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     try:
-        obs, _ = venv.reset(seed=[seed + i for i in range(n_episodes)])
+        obs, reset_info = venv.reset(seed=[seed + i for i in range(n_episodes)])
         rtg = torch.full((n_episodes, 1), target_return / norm.scale, device=device)
         done = np.zeros(n_episodes, dtype=bool)
+        if "fault" in reset_info:
+            for i in np.flatnonzero(reset_info["_fault"]):
+                records[i].fault, done[i] = str(reset_info["fault"][i]), True
         own_bar = not isinstance(progress, tqdm)
         bar = (
             tqdm(total=horizon, desc=f"eval {kind} {spec.env_id}", unit="step", disable=not progress, leave=False)
@@ -339,7 +433,7 @@ def evaluate(
         venv.close()
         model.train(was_training)
         torch.set_num_threads(threads)
-    return EvaluationResult(
+    result = EvaluationResult(
         env_id=spec.env_id,
         model_type=kind,
         target_return=float(target_return),
@@ -348,3 +442,16 @@ def evaluate(
         wall_time_s=time.perf_counter() - start,
         max_episode_steps=horizon,
     )
+    faults = result.fault_counts()
+    summary = "; ".join(f"{k} x{v}" for k, v in faults.items())
+    if not result.played:
+        raise EvaluationFaulted(
+            f"evaluate {kind} on {spec.env_id}: all {n_episodes} episodes faulted, there is no return to report "
+            f"({summary})"
+        )
+    if faults:
+        logger.warning(
+            "evaluate %s on %s: %d of %d episodes faulted and count in no aggregate (%s)",
+            kind, spec.env_id, sum(faults.values()), n_episodes, summary,
+        )  # fmt: skip
+    return result

@@ -113,8 +113,16 @@ def load_checkpoint(path: str | Path):
     path = Path(path)
     if not _is_model_dir(path):
         raise FileNotFoundError(f"{path}: no config.json; not a checkpoint written by save_pretrained")
+    from safetensors import SafetensorError
+
     try:
         return AutoModel.from_pretrained(path)
+    except SafetensorError as exc:  # truncated or overwritten mid-write: says neither which file nor what to do
+        weights = sorted(p.name for p in path.glob("*.safetensors")) or ["model.safetensors"]
+        raise ValueError(
+            f"{path / weights[0]}: not a readable safetensors file ({exc}); it is truncated or corrupt (a save that "
+            "did not finish?). Evaluate another checkpoint of the run, or save this one again"
+        ) from exc
     except OSError as exc:
         raise FileNotFoundError(f"{path}: the checkpoint's weights could not be loaded ({exc})") from exc
 
@@ -251,17 +259,22 @@ def _context(value: str) -> str | int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    doc = evaluate_checkpoints(
-        args.checkpoints,
-        n_episodes=args.episodes,
-        targets=args.targets,
-        seed=args.seed,
-        context=args.context,
-        max_episode_steps=args.max_episode_steps,
-        env_id=args.env_id,
-        out=args.out,
-        progress=not args.no_progress,
-    )
+    from .evaluation import EvaluationFaulted
+
+    try:
+        doc = evaluate_checkpoints(
+            args.checkpoints,
+            n_episodes=args.episodes,
+            targets=args.targets,
+            seed=args.seed,
+            context=args.context,
+            max_episode_steps=args.max_episode_steps,
+            env_id=args.env_id,
+            out=args.out,
+            progress=not args.no_progress,
+        )
+    except EvaluationFaulted as e:  # not a usage error (cli.main answers those): the environment failed
+        raise SystemExit(f"hf-s4dm evaluate: {e}") from None
     for r in doc["results"]:
         agg = r["aggregates"]
         extra = "".join(

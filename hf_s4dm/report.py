@@ -103,9 +103,10 @@ def _from_record(rec: dict, where: str, run: str, labels: dict[float, str]) -> E
     for key in ("env_id", "model_type", "target_return", "episodes"):
         if key not in rec:
             raise ValueError(f"{where}: missing field {key!r}; not an evaluation record of hf_s4dm")
-    episodes = rec["episodes"]
+    # a faulted episode (env error, unstable simulation, non-finite action) was not played: it counts nowhere
+    episodes = [e for e in rec["episodes"] if e.get("fault") is None]
     if not episodes:
-        raise ValueError(f"{where}: the evaluation has no episodes")
+        raise ValueError(f"{where}: the evaluation has no episodes played without a fault")
     returns = [e.get("episode_return") for e in episodes]
     if not all(isinstance(r, (int, float)) and math.isfinite(r) for r in returns):
         bad = next(i for i, r in enumerate(returns) if not (isinstance(r, (int, float)) and math.isfinite(r)))

@@ -21,6 +21,8 @@ import torch
 import hf_s4dm
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
 from hf_s4dm.data import collect, from_minari, load_episodes, make_policy
+from hf_s4dm.evaluation import EvaluationFaulted, FaultTolerantEnv, evaluate
+from hf_s4dm.evaluation_cli import evaluate_checkpoints, load_checkpoint
 
 # ------------------------------------------------------------------ the model: clear errors, float64 step
 
@@ -246,3 +248,97 @@ def test_concurrent_data_builds_wait_for_one_another_and_reuse_the_dataset(tmp_p
         else:
             os.environ["MINARI_DATASETS_PATH"] = old
     assert len(episodes) == 6 and episodes["seed"] == list(range(6))
+
+
+# ------------------------------------------------------------------ evaluation: faults apart, NaN refused
+
+
+def _hopper_model() -> S4DecisionModel:
+    torch.manual_seed(0)
+    cfg = S4DecisionConfig(state_dim=11, act_dim=3, hidden_size=16, n_layer=1, d_state=8, max_ep_len=1000,
+                           max_length=20, env_id="Hopper-v5")  # fmt: skip
+    return S4DecisionModel(cfg).eval()
+
+
+class BrokenBySeed(gym.Wrapper):
+    """A real Hopper-v5 that misbehaves by episode seed: seed % 4 == 1 -> reset raises; 2 -> a None reward at
+    step 3; 3 -> an observation of the wrong shape at step 2; 0 -> plays normally."""
+
+    def reset(self, *, seed=None, options=None):
+        self.kind, self.t = (seed or 0) % 4, 0
+        if self.kind == 1:
+            raise RuntimeError("the simulator could not load its model")
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        if self.kind == 2 and self.t == 3:
+            reward = None
+        if self.kind == 3 and self.t == 2:
+            obs = obs[:5]
+        return obs, reward, terminated, truncated, info
+
+
+def test_faulted_episodes_are_counted_apart_with_their_reason():
+    from hf_s4dm.envs.make import make_env
+
+    model = _hopper_model()
+    result = evaluate(model, n_episodes=4, seed=0, max_episode_steps=20, progress=False,
+                      env_fn=lambda: BrokenBySeed(make_env("Hopper-v5", max_episode_steps=20)))  # fmt: skip
+    faults = [e.fault for e in result.episodes]
+    assert faults[0] is None
+    assert faults[1] == "env error: reset raised RuntimeError: the simulator could not load its model"
+    assert faults[2] == "env error: step returned reward None, not a number"
+    assert faults[3] == "env error: step returned an observation has shape (5,), the observation space (11,)"
+    agg = result.aggregates()
+    assert agg["episodes"] == 1 and agg["faults"] == 3
+    clean = evaluate(model, n_episodes=1, seed=0, max_episode_steps=20, progress=False)
+    # the mean of the one played episode only (batch 4 vs 1: float32 rounding in the model's matmuls)
+    assert agg["return_mean"] == pytest.approx(clean.aggregates()["return_mean"], rel=1e-6)
+    assert agg["length_mean"] == clean.episodes[0].length
+
+
+def test_an_evaluation_where_every_episode_faulted_is_an_error():
+    from hf_s4dm.envs.make import make_env
+
+    class FailsAtFirstStep(gym.Wrapper):
+        def step(self, action):
+            raise RuntimeError("mj_step: simulation unstable")
+
+    with pytest.raises(EvaluationFaulted, match=r"all 3 episodes faulted.*step raised RuntimeError.*x3"):
+        evaluate(_hopper_model(), n_episodes=3, seed=0, max_episode_steps=20, progress=False,
+                 env_fn=lambda: FailsAtFirstStep(make_env("Hopper-v5", max_episode_steps=20)))  # fmt: skip
+
+
+def test_non_finite_action_is_the_models_fault_not_the_simulators():
+    from hf_s4dm.envs.make import make_env
+
+    env = FaultTolerantEnv(make_env("Hopper-v5"))
+    obs, _ = env.reset(seed=0)
+    before = env.unwrapped.data.qpos.copy()
+    _, reward, terminated, _, info = env.step(np.full(3, np.nan))
+    assert terminated and info["fault"] == "model: non-finite action (NaN or inf)"
+    np.testing.assert_array_equal(env.unwrapped.data.qpos, before)  # the simulator was not stepped
+    env.close()
+
+
+def test_evaluating_a_model_with_a_nan_weight_is_refused(tmp_path):
+    model = _hopper_model()
+    with torch.no_grad():
+        model.blocks[0].output_linear.weight[0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"blocks\.0\.output_linear\.weight holds 1 NaN or inf value\(s\)"):
+        evaluate(model, n_episodes=1, seed=0, max_episode_steps=5, progress=False)
+    model.save_pretrained(tmp_path / "ckpt")  # the same through `hf-s4dm evaluate`
+    with pytest.raises(ValueError, match=r"output_linear\.weight holds 1 NaN"):
+        evaluate_checkpoints([tmp_path / "ckpt"], n_episodes=1, targets="high", max_episode_steps=5,
+                             progress=False)  # fmt: skip
+
+
+def test_truncated_safetensors_names_the_file(tmp_path):
+    _hopper_model().save_pretrained(tmp_path / "ckpt")
+    weights = tmp_path / "ckpt" / "model.safetensors"
+    with open(weights, "r+b") as f:
+        f.truncate(weights.stat().st_size // 2)
+    with pytest.raises(ValueError, match=rf"{weights}: not a readable safetensors file .*truncated or corrupt"):
+        load_checkpoint(tmp_path / "ckpt")
