@@ -166,7 +166,26 @@ def train_argv(run: dict, dataset_id: str, out: Path) -> list[str]:
     ]  # fmt: skip
     if run["eval_horizon"]:
         argv += ["--eval_max_episode_steps", str(run["eval_horizon"])]
-    return argv + run["extra"]
+    return argv + own_flags(run["extra"], run["model"])
+
+
+def own_flags(extra: list[str], model: str) -> list[str]:
+    """--train-args reach every run, but a flag of one model type (--d_state, --n_head, ...) only that model's
+    runs: train.py refuses a flag the model does not use."""
+    sys.path.insert(0, str(TRAIN.parent))
+    from train import MODEL_ONLY_FLAGS
+
+    foreign = {f"--{name}" for owner, flags in MODEL_ONLY_FLAGS.items() if owner != model for name in flags}
+    out, skip = [], False
+    for i, token in enumerate(extra):
+        if skip:
+            skip = False
+            continue
+        if token.split("=")[0] in foreign:
+            skip = "=" not in token and i + 1 < len(extra) and not extra[i + 1].startswith("--")
+            continue
+        out.append(token)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------- running

@@ -14,6 +14,7 @@ Minari id or folder, a `save_to_disk` episode dataset, a D4RL-layout parquet/arr
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -32,13 +33,28 @@ from transformers import (
     TrainingArguments,
     set_seed,
 )
-from transformers.trainer_utils import get_last_checkpoint
 
 import hf_s4dm  # noqa: F401  (registers the Auto classes)
 from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfig, S4DecisionModel, hp_search
-from hf_s4dm.data import DecisionTrajectoryCollator, get_metadata, load_episodes, summarize
+from hf_s4dm.data import (
+    DecisionTrajectoryCollator,
+    episodes_fingerprint,
+    get_metadata,
+    load_episodes,
+    summarize,
+)
 from hf_s4dm.envs.specs import get_spec
 from hf_s4dm.hub import check_push_access
+from hf_s4dm.run_folder import (
+    OutputDirLock,
+    check_identity,
+    checkpoint_problem,
+    last_complete_checkpoint,
+    remove_checkpoints,
+    remove_partial_checkpoints,
+    run_identity,
+    write_identity,
+)
 from hf_s4dm.training import DecisionTrainer, JsonLogCallback, load_warm_start_config, warm_start_model
 
 logger = logging.getLogger("hf_s4dm.train")
@@ -123,6 +139,10 @@ class DataArguments:
     env_id: str | None = field(
         default=None, metadata={"help": "environment (default: from the dataset metadata)"}
     )
+    allow_env_mismatch: bool = field(
+        default=False,
+        metadata={"help": "accept an --env_id other than the environment the dataset was recorded in"},
+    )
     reward_type: str | None = field(default=None, metadata={"help": "Fetch: relabel rewards dense | sparse"})
     context_length: int = field(
         default=20, metadata={"help": "K steps per segment; 0 = whole episodes (S4DM)"}
@@ -182,6 +202,9 @@ class OfflineRLTrainingArguments(TrainingArguments):
         metadata={"help": "start over instead of resuming from the last checkpoint in output_dir"},
     )
     dataloader_num_workers: int = field(default=0)
+    # The Trainer's filter logs the running average in place of a NaN or inf loss (a diverged run then read
+    # "loss 0.0"); DecisionTrainer stops at a non-finite loss instead, and nothing may hide one.
+    logging_nan_inf_filter: bool = field(default=False)
     # Without an accelerator, CPU data parallel (gloo, `accelerate launch --multi_gpu --num_processes 2`) only
     # forms a process group when the Trainer is told it runs on the CPU.
     use_cpu: bool = field(default=not (torch.cuda.is_available() or torch.backends.mps.is_available()))
@@ -249,6 +272,128 @@ def check_arguments(model_args: ModelArguments, data_args: DataArguments, eval_a
         raise ValueError(
             "--eval_context recurrent: the Decision Transformer has no recurrent mode; use K (e.g. 20)"
         )
+    check_model_flags(model_args)
+    check_data_flags(data_args)
+    check_eval_flags(eval_args)
+
+
+# Flags that only one model type reads, and the value that means "not given" (see ModelArguments).
+MODEL_ONLY_FLAGS = {
+    "s4dm": {"d_state": None, "mode": None, "init": None, "dt_min": None, "token_layout": "interleaved",
+             "prenorm": True, "embed_layer_norm": True, "seed_preset": False},
+    "dt": {"n_head": 1},
+    "bc": {"context_steps": 1},
+}  # fmt: skip
+
+
+def check_model_flags(model_args: ModelArguments) -> None:
+    """Sizes in range, and no flag of another model type (it would be silently ignored)."""
+    model_type = model_args.model_type
+    foreign = [
+        f"--{name} ({owner} only)"
+        for owner, flags in MODEL_ONLY_FLAGS.items()
+        if owner != model_type
+        for name, unset in flags.items()
+        if getattr(model_args, name) != unset
+    ]
+    if foreign:
+        raise ValueError(
+            f"--model_type {model_type} does not use {', '.join(foreign)}; drop them, or pick the model they "
+            "belong to"
+        )
+    for name in ("hidden_size", "n_layer"):
+        value = getattr(model_args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name} must be a positive integer, got {value}")
+    if model_args.dropout is not None and not 0.0 <= model_args.dropout < 1.0:
+        raise ValueError(f"--dropout must be in [0, 1), got {model_args.dropout}")
+    if model_type == "s4dm":
+        try:  # the config validates its own fields (mode, init, d_state, dt_min, token_layout): once, there
+            s4dm_config(model_args, state_dim=1, act_dim=1)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("S4DecisionConfig.", "--", 1)) from None
+    elif model_type == "dt":
+        hidden = model_args.hidden_size or 128
+        if model_args.n_head < 1 or hidden % model_args.n_head:
+            raise ValueError(
+                f"--n_head {model_args.n_head}: must be a positive divisor of --hidden_size ({hidden})"
+            )
+    elif model_args.context_steps < 1:
+        raise ValueError(f"--context_steps must be a positive integer, got {model_args.context_steps}")
+
+
+def check_data_flags(data_args: DataArguments) -> None:
+    from hf_s4dm.data.collator import PADDING_SIDES, SAMPLINGS
+
+    if data_args.reward_type not in (None, "dense", "sparse"):
+        raise ValueError(f"--reward_type must be dense or sparse, got {data_args.reward_type!r}")
+    if data_args.padding_side not in PADDING_SIDES:
+        raise ValueError(f"--padding_side must be one of {', '.join(PADDING_SIDES)}, got {data_args.padding_side!r}")
+    if data_args.sampling not in SAMPLINGS:
+        raise ValueError(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {data_args.sampling!r}")
+    if not 0.0 < data_args.gamma <= 1.0:
+        raise ValueError(f"--gamma must be in (0, 1], got {data_args.gamma}")
+    if data_args.return_scale is not None and not (
+        math.isfinite(data_args.return_scale) and data_args.return_scale > 0
+    ):
+        raise ValueError(f"--return_scale must be a positive number, got {data_args.return_scale}")
+    if data_args.dataset is None and data_args.default_dataset_episodes < 1:
+        raise ValueError(
+            f"--default_dataset_episodes must be a positive integer, got {data_args.default_dataset_episodes}"
+        )
+
+
+def parse_target_returns(text: str) -> list[float]:
+    """--eval_target_returns "3600,1800" -> [3600.0, 1800.0]; ValueError naming the entry that is not a number."""
+    targets = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise ValueError(
+                f"--eval_target_returns {text!r}: {part.strip()!r} is not a number; give comma-separated returns, "
+                "e.g. 3600,1800"
+            ) from None
+        if not math.isfinite(value):
+            raise ValueError(f"--eval_target_returns {text!r}: {part.strip()!r} is not a finite return")
+        targets.append(value)
+    return targets
+
+
+def check_eval_flags(eval_args: EvalArguments) -> None:
+    """The evaluation flags, now: otherwise they would first fail at step eval_steps, before its checkpoint."""
+    if eval_args.eval_episodes < 0:
+        raise ValueError(f"--eval_episodes must be >= 0 (0 = no rollouts), got {eval_args.eval_episodes}")
+    if eval_args.eval_context.isdigit() and int(eval_args.eval_context) < 1:
+        raise ValueError(f"--eval_context K must be a positive number of steps, got {eval_args.eval_context}")
+    if eval_args.eval_max_episode_steps is not None and eval_args.eval_max_episode_steps < 1:
+        raise ValueError(
+            f"--eval_max_episode_steps must be a positive integer (default: the env's horizon), got "
+            f"{eval_args.eval_max_episode_steps}"
+        )
+    if eval_args.eval_seed < 0:
+        raise ValueError(f"--eval_seed must be >= 0 (episode i is reset with eval_seed + i), got {eval_args.eval_seed}")
+    if eval_args.eval_target_returns is not None:
+        parse_target_returns(eval_args.eval_target_returns)
+
+
+def check_env_matches(data_args: DataArguments, recorded: str | None, dataset_id: str) -> None:
+    """--env_id must name the environment the dataset was recorded in, unless --allow_env_mismatch."""
+    if data_args.env_id is None or recorded is None or data_args.allow_env_mismatch:
+        return
+
+    def canonical(env_id: str) -> str:
+        try:
+            return get_spec(env_id).env_id
+        except ValueError:
+            return env_id
+
+    if canonical(data_args.env_id) != canonical(recorded):
+        raise ValueError(
+            f"--env_id {data_args.env_id} but {dataset_id} was recorded in {recorded}: the policy would learn from "
+            f"one environment and be evaluated in another. Drop --env_id (the dataset's is used), or pass "
+            "--allow_env_mismatch if that is what you want"
+        )
 
 
 def ensure_default_dataset(n_episodes: int) -> str:
@@ -268,26 +413,27 @@ def ensure_default_dataset(n_episodes: int) -> str:
     return build_reference_dataset("hopper-medium", size=n_episodes).spec.dataset_id
 
 
+def s4dm_config(model_args: ModelArguments, **sizes) -> S4DecisionConfig:
+    """The S4DM config the flags ask for (`sizes`: state_dim, act_dim, max_ep_len, max_length)."""
+    kwargs = dict(
+        sizes,
+        token_layout=model_args.token_layout,
+        prenorm=model_args.prenorm,
+        embed_layer_norm=model_args.embed_layer_norm,
+    )
+    for name in ("hidden_size", "n_layer", "d_state", "mode", "init", "dropout", "dt_min"):
+        if getattr(model_args, name) is not None:  # else the config's (or the preset's) default
+            kwargs[name] = getattr(model_args, name)
+    if not model_args.seed_preset:
+        kwargs.setdefault("mode", DEFAULT_S4DM_MODE)
+    return S4DecisionConfig.seed_preset(**kwargs) if model_args.seed_preset else S4DecisionConfig(**kwargs)
+
+
 def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep_len: int, max_length: int):
     """A fresh model of `model_type` sized for the data."""
     common = {"state_dim": state_dim, "act_dim": act_dim, "max_ep_len": max_ep_len}
     if model_args.model_type == "s4dm":
-        kwargs = dict(
-            common,
-            token_layout=model_args.token_layout,
-            max_length=max_length,
-            prenorm=model_args.prenorm,
-            embed_layer_norm=model_args.embed_layer_norm,
-        )
-        for name in ("hidden_size", "n_layer", "d_state", "mode", "init", "dropout", "dt_min"):
-            if getattr(model_args, name) is not None:  # else the config's (or the preset's) default
-                kwargs[name] = getattr(model_args, name)
-        if not model_args.seed_preset:
-            kwargs.setdefault("mode", DEFAULT_S4DM_MODE)
-        config = (
-            S4DecisionConfig.seed_preset(**kwargs) if model_args.seed_preset else S4DecisionConfig(**kwargs)
-        )
-        return S4DecisionModel(config)
+        return S4DecisionModel(s4dm_config(model_args, max_length=max_length, **common))
     hidden_size = model_args.hidden_size or 128  # DT reference width and depth, BC at the same size
     n_layer = model_args.n_layer or 3
     if model_args.model_type == "dt":
@@ -359,6 +505,15 @@ def main(argv: list[str] | None = None) -> dict:
         training_args.hub_model_id = check_push_access(
             training_args.hub_model_id, training_args.output_dir, token=training_args.hub_token
         )
+    # One run per output folder for the life of the run: a second one stops here, naming the first. Rank 0
+    # holds the lock for all ranks of a data-parallel run.
+    lock = OutputDirLock(training_args.output_dir) if training_args.process_index == 0 else None
+    with lock or contextlib.nullcontext():
+        return train(model_args, data_args, eval_args, training_args, search_args, space)
+
+
+def train(model_args, data_args, eval_args, training_args, search_args, space) -> dict:
+    """The run itself, in its locked output folder: data, model, Trainer, training, final evaluation."""
     init_config = (
         load_warm_start_config(model_args.init_from, model_args.model_type) if model_args.init_from else None
     )
@@ -380,7 +535,9 @@ def main(argv: list[str] | None = None) -> dict:
         "dataset %s: %d episodes, %d steps, return max / mean / min %.1f / %.1f / %.1f",
         dataset_id, summary.n_episodes, summary.n_steps, summary.return_max, summary.return_mean, summary.return_min,
     )  # fmt: skip
-    env_id = data_args.env_id or get_metadata(episodes).get("env_id")
+    recorded_env = get_metadata(episodes).get("env_id")
+    check_env_matches(data_args, recorded_env, dataset_id)
+    env_id = data_args.env_id or recorded_env
     if env_id is None:
         raise ValueError(f"{dataset_id}: the dataset names no environment; pass --env_id (e.g. Hopper-v5)")
     spec = get_spec(env_id)
@@ -456,7 +613,7 @@ def main(argv: list[str] | None = None) -> dict:
     # ---------------------------------------------------------------- model
     max_length = K or longest
     targets = (
-        [float(x) for x in eval_args.eval_target_returns.split(",")]
+        parse_target_returns(eval_args.eval_target_returns)
         if eval_args.eval_target_returns
         else list(spec.target_returns)
     )
@@ -529,15 +686,8 @@ def main(argv: list[str] | None = None) -> dict:
         return run_search(trainer, space, training_args.output_dir, search_args.hp_storage)
 
     # ---------------------------------------------------------------- train
-    checkpoint = training_args.resume_from_checkpoint
-    if (
-        checkpoint is None
-        and os.path.isdir(training_args.output_dir)
-        and not training_args.overwrite_output_dir
-    ):
-        checkpoint = get_last_checkpoint(training_args.output_dir)
-        if checkpoint:
-            logger.info("resuming from %s (pass --overwrite_output_dir to start over)", checkpoint)
+    identity = run_identity(dataset_identity(dataset_id, data_args, episodes), model.config)
+    checkpoint = resume_point(training_args, identity)
     result = trainer.train(resume_from_checkpoint=checkpoint)
     metrics = dict(result.metrics)
     last_eval = [h for h in trainer.state.log_history if "eval_return_mean" in h]
@@ -604,6 +754,44 @@ def run_search(trainer: DecisionTrainer, space: dict, output_dir: str, storage: 
     table = hp_search.write_table(kwargs["storage"], Path(output_dir) / "hp_search.md")
     print(table.read_text(encoding="utf-8"))
     return {"hp_search": str(table), "storage": kwargs["storage"]}
+
+
+def dataset_identity(dataset_id: str, data_args: DataArguments, episodes) -> dict:
+    """The dataset part of the run's identity (run.json): id, config, reward relabelling, content fingerprint."""
+    return {
+        "id": dataset_id,
+        "config": data_args.dataset_config,
+        "reward_type": data_args.reward_type,
+        "fingerprint": episodes_fingerprint(episodes),
+        "episodes": len(episodes),
+    }
+
+
+def resume_point(training_args: OfflineRLTrainingArguments, identity: dict) -> str | None:
+    """The checkpoint this run continues from (None: from scratch), after checking that the output folder (and
+    an explicit --resume_from_checkpoint) holds a run of the same dataset and architecture; records the run's
+    identity in output_dir/run.json. Raises ValueError before any training otherwise."""
+    output_dir, main_process = training_args.output_dir, training_args.process_index == 0
+    checkpoint = training_args.resume_from_checkpoint
+    if training_args.overwrite_output_dir:
+        if main_process:
+            remove_checkpoints(output_dir)  # a later resume must never pick up the replaced run's checkpoints
+    else:
+        check_identity(output_dir, identity)
+    if main_process:
+        remove_partial_checkpoints(output_dir)
+    if checkpoint is not None:
+        problem = checkpoint_problem(checkpoint) if os.path.isdir(checkpoint) else "no such folder"
+        if problem:
+            raise ValueError(f"--resume_from_checkpoint {checkpoint}: {problem}; pass a complete checkpoint-N folder")
+        check_identity(checkpoint, identity)
+    elif not training_args.overwrite_output_dir:
+        checkpoint = last_complete_checkpoint(output_dir)
+        if checkpoint:
+            logger.info("resuming from %s (pass --overwrite_output_dir to start over)", checkpoint)
+    if main_process:
+        write_identity(output_dir, identity)
+    return checkpoint
 
 
 def _fmt(x) -> str:

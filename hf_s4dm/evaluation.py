@@ -215,23 +215,33 @@ class FaultTolerantEnv(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+def first_non_finite(model: torch.nn.Module) -> tuple[str, int, int] | None:
+    """(name, NaN/inf count, size) of the first floating parameter or buffer of `model` that holds NaN or inf,
+    or None. Cheap when all is well: one fused norm over the tensors and one device sync."""
+    tensors = [(n, t) for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_floating_point()]
+    if not tensors:
+        return None
+    with torch.no_grad():
+        norms = torch._foreach_norm([t.detach() for _, t in tensors], ord=float("inf"))  # NaN/inf propagate
+        if bool(torch.isfinite(torch.stack(norms)).all()):
+            return None
+        for name, t in tensors:
+            bad = int((~torch.isfinite(t)).sum())
+            if bad:
+                return name, bad, t.numel()
+    return None
+
+
 def check_finite_parameters(model: torch.nn.Module, where: str = "evaluate") -> None:
     """Raises ValueError naming the first parameter or buffer holding NaN or inf: such a model has diverged or
     its checkpoint is corrupt, and any number it produced would not mean anything."""
-    tensors = list(model.named_parameters()) + list(model.named_buffers())
-    floats = [(n, t) for n, t in tensors if t.is_floating_point() or t.is_complex()]
-    if not floats:
-        return
-    with torch.no_grad():
-        finite = torch.stack([torch.isfinite(t).all() for _, t in floats])  # one device sync for all of them
-    if bool(finite.all()):
-        return
-    name, tensor = floats[int((~finite).nonzero()[0, 0])]
-    bad = int((~torch.isfinite(tensor)).sum())
-    raise ValueError(
-        f"{where}: the model's {name} holds {bad} NaN or inf value(s) of {tensor.numel()}; the model diverged or "
-        "its checkpoint is corrupt. Evaluate an earlier checkpoint (checkpoint-* of its run)"
-    )
+    bad = first_non_finite(model)
+    if bad is not None:
+        name, count, numel = bad
+        raise ValueError(
+            f"{where}: the model's {name} holds {count} NaN or inf value(s) of {numel}; the model diverged or its "
+            "checkpoint is corrupt. Evaluate an earlier checkpoint (checkpoint-* of its run)"
+        )
 
 
 class EvaluationFaulted(RuntimeError):

@@ -25,6 +25,7 @@ import json
 import logging
 import math
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -137,12 +138,75 @@ class DecisionTrainer(Trainer):
             from .hub import model_tags
 
             self.model.add_model_tags(model_tags(self.model.config))
+        self.add_callback(FiniteParametersCallback())
+        self._checkpoint_root: str | None = None
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         labels = inputs.pop("labels")
         outputs = model(**inputs)
         loss = action_loss(outputs.action_preds, labels, inputs["attention_mask"])
         return (loss, outputs) if return_outputs else loss
+
+    def training_step(self, model, inputs, num_items_in_batch=None):
+        loss = super().training_step(model, inputs, num_items_in_batch)
+        if not torch.isfinite(loss):  # one device sync, as the Trainer's own NaN filter costs
+            raise TrainingDiverged(self.args, self.state.global_step + 1, f"the loss is {loss.item()}")
+        return loss
+
+    def _get_grad_norm(self, model, grad_norm=None):
+        grad_norm = super()._get_grad_norm(model, grad_norm=grad_norm)
+        # before the optimizer step: the parameters are still those of the last step that was good
+        if grad_norm is not None and not math.isfinite(float(grad_norm)):
+            raise TrainingDiverged(
+                self.args, self.state.global_step + 1, f"the gradient norm is {float(grad_norm)}"
+            )
+        return grad_norm
+
+    # ------------------------------------------------------------------ atomic checkpoints
+    def _get_output_dir(self, trial) -> str:
+        return self._checkpoint_root or super()._get_output_dir(trial)
+
+    def _save_checkpoint(self, model, trial) -> None:
+        """`Trainer._save_checkpoint` into `.partial-checkpoint-N/checkpoint-N`, moved to `checkpoint-N` once every
+        process has written its part: a crash mid-save leaves no `checkpoint-N` that looks complete and is not
+        (run_folder.last_complete_checkpoint resumes from the one before). Old checkpoints are rotated out only
+        after the new one is in place."""
+        from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR, rotate_checkpoints
+
+        from .run_folder import STAGING_PREFIX
+
+        run_dir = super()._get_output_dir(trial)
+        name = f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}"
+        staging = os.path.join(run_dir, STAGING_PREFIX + name)
+        final = os.path.join(run_dir, name)
+        self._checkpoint_root = staging
+        save_total_limit, self.args.save_total_limit = self.args.save_total_limit, None  # rotation: below
+        try:
+            super()._save_checkpoint(model, trial)
+        finally:
+            self._checkpoint_root = None
+            self.args.save_total_limit = save_total_limit
+        self.accelerator.wait_for_everyone()  # every rank's RNG state is in the staging folder
+        if self.args.should_save:
+            best = self.state.best_global_step
+            best_dir = os.path.join(run_dir, f"{PREFIX_CHECKPOINT_DIR}-{best}") if best else None
+            if best_dir and (best == self.state.global_step or os.path.isdir(best_dir)):
+                # the Trainer saw the staging path; the state saved with the checkpoint must name the final one
+                self.state.best_model_checkpoint = best_dir
+                self.state.save_to_json(os.path.join(staging, name, "trainer_state.json"))
+            if os.path.isdir(final):  # a checkpoint of the same step from an earlier attempt: replaced whole
+                old = final + ".replaced"
+                os.replace(final, old)
+                shutil.rmtree(old)
+            os.replace(os.path.join(staging, name), final)
+            shutil.rmtree(staging, ignore_errors=True)
+            rotate_checkpoints(
+                output_dir=run_dir,
+                save_total_limit=save_total_limit,
+                best_model_checkpoint=self.state.best_model_checkpoint,
+                use_mtime=True,
+            )
+        self.accelerator.wait_for_everyone()
 
     def prediction_step(self, model, inputs, prediction_loss_only, ignore_keys=None):
         inputs = self._prepare_inputs(inputs)
@@ -302,6 +366,39 @@ class DecisionTrainer(Trainer):
             trainer_state=dataclasses.asdict(self.state) if self.state.global_step else None,
             training_args=self.args.to_dict() if self.state.global_step else None,
         )
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss, gradient norm or parameter went NaN or inf: training stopped at that step, nothing of it saved."""
+
+    def __init__(self, args, step: int, what: str) -> None:
+        from .run_folder import last_complete_checkpoint
+
+        last = last_complete_checkpoint(args.output_dir) if args.output_dir else None
+        super().__init__(
+            f"training diverged at step {step}: {what}. Training stopped before anything of step {step} was saved; "
+            f"the last good checkpoint is {last or 'none (none was saved yet)'}. Lower --learning_rate "
+            f"(now {args.learning_rate:g}), clip gradients with --max_grad_norm > 0 (now {args.max_grad_norm:g}), "
+            "or look for outliers in the data"
+        )
+        self.step = step
+
+
+class FiniteParametersCallback(TrainerCallback):
+    """Stops training at the end of a step whose update left a parameter NaN or inf, before that step can be
+    logged, evaluated or saved (the Trainer runs every callback's `on_step_end` first)."""
+
+    def on_step_end(self, args, state, control, model=None, **kwargs):
+        if model is None:
+            return
+        from .evaluation import first_non_finite
+
+        bad = first_non_finite(model)
+        if bad is not None:
+            name, count, numel = bad
+            raise TrainingDiverged(
+                args, state.global_step, f"the optimizer step left {count} of {numel} values of parameter {name} NaN or inf"
+            )
 
 
 class JsonLogCallback(TrainerCallback):

@@ -59,9 +59,9 @@ def base_args(out: Path, model_type: str, steps: int) -> list[str]:
     return [
         "--dataset", DATASET, "--model_type", model_type, "--output_dir", str(out), "--max_steps", str(steps),
         "--per_device_train_batch_size", "16", "--learning_rate", "1e-3", "--warmup_steps", "0",
-        "--logging_steps", "5", "--hidden_size", "32", "--n_layer", "2", "--d_state", "16",
+        "--logging_steps", "5", "--hidden_size", "32", "--n_layer", "2",
         "--context_length", "10", "--eval_episodes", "2", "--disable_tqdm", "true", "--seed", "3",
-    ]  # fmt: skip
+    ] + (["--d_state", "16"] if model_type == "s4dm" else [])  # fmt: skip
 
 
 def losses(out: Path) -> list[float]:
@@ -206,7 +206,8 @@ def test_two_process_data_parallel_on_cpu(minari_dir, tmp_path):
     "extra,message",
     [
         (["--model_type", "gpt5"], "model_type"),
-        (["--env_id", "FetchPush-v4"], "state_dim"),
+        (["--env_id", "FetchPush-v4"], "recorded in Hopper-v5.*--allow_env_mismatch"),
+        (["--env_id", "FetchPush-v4", "--allow_env_mismatch"], "state_dim"),
         (["--env_id", "Nowhere-v0"], "unknown environment"),
         (["--context_length", "0", "--model_type", "dt"], "whole episodes"),
         (["--dataset", "no/such/dataset-v0"], "no/such/dataset-v0"),
@@ -306,17 +307,21 @@ def test_init_from_goes_on_learning(short_run, tmp_path):
 def test_init_from_bad_checkpoints_stop_before_training(short_run, tmp_path):
     import shutil
 
-    def run(init_from, *extra, dataset="test/dc1000/behavior-v0"):
+    def run(init_from, *extra, dataset="test/dc1000/behavior-v0", drop=()):
         out = tmp_path / "bad-warm"
+        args = delayed_credit_args(out, dataset, 1)
+        for flag in drop:  # flags of another model type are an error of their own
+            del args[args.index(flag) : args.index(flag) + 2]
         try:
-            main(delayed_credit_args(out, dataset, 1) + ["--init_from", str(init_from), *extra])
+            main(args + ["--init_from", str(init_from), *extra])
         finally:
             assert not (out / "model.safetensors").exists() and not (out / "log.jsonl").exists()
 
     with pytest.raises(FileNotFoundError, match="no such folder"):
         run(tmp_path / "nowhere")
     with pytest.raises(ValueError, match="pass --model_type s4dm"):
-        run(short_run, "--model_type", "bc", "--context_length", "10")
+        run(short_run, "--model_type", "bc", "--context_length", "10",
+            drop=("--d_state", "--mode", "--init", "--token_layout"))  # fmt: skip
     with pytest.raises(ValueError, match="hidden_size=16"):
         run(short_run, "--hidden_size", "32")
     with pytest.raises(ValueError, match="init_time_scale must be a positive"):

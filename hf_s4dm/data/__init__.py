@@ -6,7 +6,7 @@ The reference datasets (`build_reference_dataset`, hf_s4dm/data/reference.py) ar
 
 from .collator import BATCH_KEYS, DecisionTrajectoryCollator, discounted_returns_to_go
 from .collect import collect, make_policy, make_recording_env, register_policy
-from .episodes import episode_features, episodes_to_dataset, get_metadata, set_metadata
+from .episodes import episode_features, episodes_fingerprint, episodes_to_dataset, get_metadata, set_metadata
 from .hub_source import HUB_COLUMNS, from_hub
 from .iteration import iter_episodes
 from .load import load_episodes
@@ -31,6 +31,7 @@ __all__ = [
     "episodes_to_dataset",
     "from_hub",
     "from_minari",
+    "episodes_fingerprint",
     "get_metadata",
     "iter_episodes",
     "load_episodes",

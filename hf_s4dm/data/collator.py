@@ -29,6 +29,8 @@ from .validation import STEP_FIELDS, validate_episode
 STATE_STD_EPS = 1e-6
 ACTION_PAD = -10.0
 BATCH_KEYS = ("states", "actions", "rewards", "returns_to_go", "timesteps", "attention_mask", "labels")
+PADDING_SIDES = ("left", "right")  # left: the DT reference
+SAMPLINGS = ("length", "uniform")  # episodes drawn ∝ length (DT reference) or uniformly
 
 
 def discounted_returns_to_go(rewards: np.ndarray, gamma: float = 1.0) -> np.ndarray:
@@ -74,7 +76,7 @@ class DecisionTrajectoryCollator:
                 f"DecisionTrajectoryCollator: context_length must be a positive int or None (whole "
                 f"episodes), got {context_length!r}"
             )
-        if padding_side not in ("left", "right"):
+        if padding_side not in PADDING_SIDES:
             raise ValueError(
                 f"DecisionTrajectoryCollator: padding_side must be 'left' or 'right', got {padding_side!r}"
             )
@@ -88,7 +90,7 @@ class DecisionTrajectoryCollator:
             raise ValueError(
                 f"DecisionTrajectoryCollator: max_ep_len must be a positive int, got {max_ep_len!r}"
             )
-        if sampling not in ("length", "uniform"):
+        if sampling not in SAMPLINGS:
             raise ValueError(
                 f"DecisionTrajectoryCollator: sampling must be 'length' or 'uniform', got {sampling!r}"
             )

@@ -12,6 +12,7 @@ Metadata (env id, source, reward type, the summary statistics) is a JSON object 
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -93,6 +94,34 @@ def episodes_to_dataset(
     return dataset
 
 
+def episodes_fingerprint(dataset: datasets.Dataset) -> str:
+    """16 hex digits of sha256 over the step fields of every episode (values and episode lengths, in order):
+    equal for the same data however it was loaded, different as soon as one number or episode differs."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if dataset._indices is not None:  # a select / shuffle view: hash the rows it shows, in its order
+        dataset = dataset.flatten_indices()
+    digest = hashlib.sha256()
+
+    def feed(array: pa.Array) -> None:
+        if isinstance(array, pa.ExtensionArray):
+            array = array.storage
+        if pa.types.is_list(array.type) or pa.types.is_large_list(array.type):
+            digest.update(pc.list_value_length(array).to_numpy(zero_copy_only=False).astype(np.int64).tobytes())
+            feed(array.flatten())
+        else:
+            digest.update(array.to_numpy(zero_copy_only=False).tobytes())
+
+    table = dataset.data.table
+    for name in ("observations", "actions", "rewards", "terminations", "truncations"):
+        if name in table.column_names:
+            digest.update(name.encode())
+            for chunk in table.column(name).chunks:
+                feed(chunk)
+    return digest.hexdigest()[:16]
+
+
 def get_metadata(dataset: datasets.Dataset) -> dict[str, Any]:
     """The metadata dict an episode dataset carries ({} for a dataset made elsewhere)."""
     try:
@@ -115,4 +144,4 @@ def set_metadata(dataset: datasets.Dataset, metadata: Mapping[str, Any]) -> data
     return dataset
 
 
-__all__ = ["episode_features", "episodes_to_dataset", "get_metadata", "set_metadata"]
+__all__ = ["episode_features", "episodes_fingerprint", "episodes_to_dataset", "get_metadata", "set_metadata"]
