@@ -7,22 +7,30 @@ Each test reproduces one way a user's work or results were lost or silently wron
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
+import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import datasets
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 
 import hf_s4dm
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
 from hf_s4dm.data import collect, from_minari, load_episodes, make_policy
 from hf_s4dm.evaluation import EvaluationFaulted, FaultTolerantEnv, evaluate
 from hf_s4dm.evaluation_cli import evaluate_checkpoints, load_checkpoint
+from hf_s4dm.run_folder import LOCK_FILE
 
 # ------------------------------------------------------------------ the model: clear errors, float64 step
 
@@ -342,3 +350,193 @@ def test_truncated_safetensors_names_the_file(tmp_path):
         f.truncate(weights.stat().st_size // 2)
     with pytest.raises(ValueError, match=rf"{weights}: not a readable safetensors file .*truncated or corrupt"):
         load_checkpoint(tmp_path / "ckpt")
+
+
+# ------------------------------------------------------------------ examples/train.py: arguments, folder, crashes
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN = ROOT / "examples" / "train.py"
+
+
+def _train_main():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        from train import main
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    return main
+
+
+def train_args(out: Path, steps: int = 8, dataset: str = DATASET) -> list[str]:
+    return [
+        "--dataset", dataset, "--model_type", "s4dm", "--output_dir", str(out), "--max_steps", str(steps),
+        "--per_device_train_batch_size", "8", "--learning_rate", "1e-3", "--warmup_steps", "0",
+        "--logging_steps", "2", "--hidden_size", "16", "--n_layer", "1", "--d_state", "8", "--mode", "diag",
+        "--context_length", "10", "--validation_episodes", "0", "--eval_episodes", "0", "--eval_strategy", "no",
+        "--save_strategy", "steps", "--save_steps", "4", "--save_total_limit", "5", "--disable_tqdm", "true",
+        "--seed", "3",
+    ]  # fmt: skip
+
+
+def _env(minari_dir) -> dict:
+    return dict(os.environ, MINARI_DATASETS_PATH=str(minari_dir), OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--eval_max_episode_steps", "0"], r"--eval_max_episode_steps must be a positive integer"),
+        (["--eval_context", "0"], r"--eval_context K must be a positive number of steps, got 0"),
+        (["--eval_episodes", "-1"], r"--eval_episodes must be >= 0"),
+        (["--eval_target_returns", "abc"], r"--eval_target_returns 'abc': 'abc' is not a number"),
+        (["--eval_target_returns", "3600,nan"], r"'nan' is not a finite return"),
+        (["--model_type", "dt", "--d_state", "16"], r"--model_type dt does not use --d_state \(s4dm only\)"),
+        (["--model_type", "bc", "--seed_preset", "true", "--n_head", "2"],
+         r"--model_type bc does not use --seed_preset \(s4dm only\), --n_head \(dt only\)"),
+        (["--model_type", "s4dm", "--context_steps", "4"], r"does not use --context_steps \(bc only\)"),
+        (["--d_state", "7"], r"--d_state=7: must be even"),
+        (["--mode", "diag", "--init", "hippo"], r"--init='hippo'"),
+        (["--hidden_size", "0"], r"--hidden_size must be a positive integer, got 0"),
+        (["--model_type", "dt", "--hidden_size", "30", "--n_head", "4"], r"--n_head 4: must be a positive divisor"),
+        (["--gamma", "0"], r"--gamma must be in \(0, 1\]"),
+        (["--padding_side", "middle"], r"--padding_side must be one of left, right"),
+        (["--reward_type", "shaped"], r"--reward_type must be dense or sparse"),
+    ],
+)  # fmt: skip
+def test_every_bad_argument_stops_before_any_data_is_read(tmp_path, extra, message):
+    """The dataset does not exist: an argument error that comes first was found before any data was read."""
+    out = tmp_path / "bad"
+    argv = ["--dataset", "no/such/dataset-v0", "--output_dir", str(out), "--max_steps", "2", *extra]
+    with pytest.raises(ValueError, match=message):
+        _train_main()(argv)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_env_id_other_than_the_datasets_needs_allow_env_mismatch(minari_dir, tmp_path):
+    main = _train_main()
+    with pytest.raises(ValueError, match=r"--env_id Walker2d-v5 but .* was recorded in Hopper-v5.*--allow_env_mismatch"):
+        main(train_args(tmp_path / "a") + ["--env_id", "Walker2d-v5"])
+    with pytest.raises(ValueError, match=r"state_dim=11, act_dim=3 but Walker2d-v5 has state_dim=17"):
+        main(train_args(tmp_path / "a") + ["--env_id", "Walker2d-v5", "--allow_env_mismatch"])
+
+
+def test_nan_blow_up_exits_non_zero_before_its_next_checkpoint(minari_dir, tmp_path):
+    out = tmp_path / "blowup"
+    argv = train_args(out, steps=40) + ["--learning_rate", "1e6", "--max_grad_norm", "0", "--save_steps", "2",
+                                        "--logging_steps", "1"]  # fmt: skip
+    proc = subprocess.run([sys.executable, str(TRAIN), *argv], capture_output=True, text=True, env=_env(minari_dir),
+                          timeout=600)  # fmt: skip
+    assert proc.returncode != 0
+    found = re.search(r"training diverged at step (\d+): (the loss is nan|the gradient norm is nan|the optimizer "
+                      r"step left \d+ of \d+ values of parameter \S+ NaN or inf)", proc.stderr)  # fmt: skip
+    assert found, proc.stderr[-3000:]
+    step = int(found.group(1))
+    saved = sorted(int(p.name.split("-")[1]) for p in out.glob("checkpoint-*"))
+    assert saved and max(saved) < step  # nothing of the diverged step (or after it) was saved
+    assert f"the last good checkpoint is {out / f'checkpoint-{max(saved)}'}" in proc.stderr
+    for row in (json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()):
+        if "loss" in row:  # what was logged is a real loss: never a NaN averaged away into 0.0
+            assert math.isfinite(row["loss"]) and row["step"] < step
+    assert not (out / "model.safetensors").exists()
+
+
+# Runs examples/train.py and kills itself with SIGKILL in the middle of writing checkpoint-8's weights: half of
+# model.safetensors is on disk when the process dies, as with a kill -9 (or an OOM kill) during the save.
+_KILLED_DURING_SAVE = """
+import os, runpy, signal, sys
+import transformers.modeling_utils as mu
+real = mu.safe_save_file
+def save_and_die(tensors, filename, *args, **kwargs):
+    real(tensors, filename, *args, **kwargs)
+    if "checkpoint-8" in str(filename):
+        size = os.path.getsize(filename)
+        with open(filename, "r+b") as f:
+            f.truncate(size // 2)
+        os.kill(os.getpid(), signal.SIGKILL)
+mu.safe_save_file = save_and_die
+sys.argv = [sys.argv[1], *sys.argv[2:]]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+def test_kill_during_a_checkpoint_save_then_resume_ends_bit_identical(minari_dir, tmp_path, caplog):
+    main = _train_main()
+    main(train_args(tmp_path / "whole", steps=12))  # the uninterrupted run
+    out = tmp_path / "killed"
+    proc = subprocess.run([sys.executable, "-c", _KILLED_DURING_SAVE, str(TRAIN), *train_args(out, steps=12)],
+                          capture_output=True, text=True, env=_env(minari_dir), timeout=600)  # fmt: skip
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+    assert (out / "checkpoint-4").is_dir() and not (out / "checkpoint-8").exists()
+    assert (out / LOCK_FILE).exists()  # left behind by the dead process
+    # what a save interrupted under older code left: a checkpoint-N folder with a 0-byte config.json
+    shutil.copytree(out / "checkpoint-4", out / "checkpoint-9")
+    (out / "checkpoint-9" / "config.json").write_text("")
+    with caplog.at_level(logging.WARNING):
+        main(train_args(out, steps=12))
+    text = caplog.text
+    assert "took over the lock left by pid" in text
+    assert f"skipping {out / 'checkpoint-9'}: config.json is empty" in text
+    assert "a checkpoint save that did not finish" in text  # the .partial-checkpoint-8 folder, removed
+    assert not list(out.glob(".partial-*"))
+    a = load_file(tmp_path / "whole" / "model.safetensors")
+    b = load_file(out / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert json.loads((out / "checkpoint-12" / "trainer_state.json").read_text())["global_step"] == 12
+
+
+def test_two_train_processes_into_one_folder(minari_dir, tmp_path, caplog):
+    """A second examples/train.py into a live run's folder stops at once naming the first; once the first is
+    gone (kill -9), its lock is stale and the next run takes it over."""
+    out = tmp_path / "shared"
+    env = _env(minari_dir)
+    first = subprocess.Popen([sys.executable, str(TRAIN), *train_args(out, steps=100_000), "--save_strategy", "no"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)  # fmt: skip
+    try:
+        deadline = time.time() + 300
+        while not ((out / LOCK_FILE).is_file() and f'"pid": {first.pid}' in (out / LOCK_FILE).read_text()):
+            assert first.poll() is None and time.time() < deadline, "the first run never took the lock"
+            time.sleep(0.2)
+        second = subprocess.run([sys.executable, str(TRAIN), *train_args(out, steps=4)], capture_output=True,
+                                text=True, env=env, timeout=600)  # fmt: skip
+        assert second.returncode != 0
+        assert re.search(rf"{out} is in use by another run \(pid {first.pid} on .*train\.py .*--output_dir {out}",
+                         second.stderr), second.stderr[-3000:]  # fmt: skip
+        assert first.poll() is None  # the first run goes on, untouched
+    finally:
+        first.kill()
+        first.wait()
+    with caplog.at_level(logging.WARNING):
+        _train_main()(train_args(out, steps=4))
+    assert f"took over the lock left by pid {first.pid}" in caplog.text
+    assert (out / "checkpoint-4").is_dir() and not (out / LOCK_FILE).exists()  # released on exit
+
+
+def test_a_finished_folder_of_another_dataset_or_model_stops_before_training(minari_dir, tmp_path):
+    main = _train_main()
+    out = tmp_path / "run"
+    main(train_args(out, steps=8))  # checkpoint-4 and checkpoint-8
+    identity = json.loads((out / "run.json").read_text())
+    assert identity["dataset"]["id"] == DATASET and identity["dataset"]["episodes"] == 8
+    assert identity["architecture"]["hidden_size"] == 16 and identity["architecture"]["model_type"] == "s4_decision"
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+
+    with pytest.raises(ValueError, match=r"its model differs in hidden_size \(16, this run 32\).*use "
+                                         r"--overwrite_output_dir, or another --output_dir"):  # fmt: skip
+        main(train_args(out, steps=8) + ["--hidden_size", "32"])
+    other = "test/hopper/other-v0"
+    collect("Hopper-v5", "random", n_episodes=6, dataset_id=other, seed=100, progress=False)
+    with pytest.raises(ValueError, match=rf"its dataset is {DATASET}, 8 episodes, fingerprint \w+; this run's is "
+                                         rf"{other}, 6 episodes"):  # fmt: skip
+        main(train_args(out, steps=8, dataset=other))
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before  # nothing touched
+
+    # a folder from before run.json: the architecture of its checkpoint still stops a mismatched resume
+    (out / "run.json").unlink()
+    with pytest.raises(ValueError, match=r"hidden_size \(16, this run 32\)"):
+        main(train_args(out, steps=8) + ["--hidden_size", "32"])
+
+    main(train_args(out, steps=4, dataset=other) + ["--overwrite_output_dir"])  # starts over, on purpose:
+    # the earlier run's checkpoints are gone, so no later resume can continue from its checkpoint-8
+    assert json.loads((out / "run.json").read_text())["dataset"]["id"] == other
+    state = json.loads((out / "checkpoint-4" / "trainer_state.json").read_text())
+    assert state["global_step"] == 4 and sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-4"]
