@@ -386,19 +386,22 @@ class TrainingDiverged(RuntimeError):
 
 class FiniteParametersCallback(TrainerCallback):
     """Stops training at the end of a step whose update left a parameter NaN or inf, before that step can be
-    logged, evaluated or saved (the Trainer runs every callback's `on_step_end` first)."""
+    logged, evaluated or saved (the Trainer runs every callback's `on_step_end` first, and this one comes after
+    the flow callback that decides whether the step is logged, evaluated or saved). Other steps are left to the
+    loss check of the next step: a NaN parameter makes a NaN loss."""
 
     def on_step_end(self, args, state, control, model=None, **kwargs):
-        if model is None:
+        last = state.max_steps > 0 and state.global_step >= state.max_steps
+        acts = control.should_log or control.should_evaluate or control.should_save or control.should_training_stop
+        if model is None or not (acts or last):
             return
         from .evaluation import first_non_finite
 
         bad = first_non_finite(model)
         if bad is not None:
             name, count, numel = bad
-            raise TrainingDiverged(
-                args, state.global_step, f"the optimizer step left {count} of {numel} values of parameter {name} NaN or inf"
-            )
+            what = f"the optimizer step left {count} of {numel} values of parameter {name} NaN or inf"
+            raise TrainingDiverged(args, state.global_step, what)
 
 
 class JsonLogCallback(TrainerCallback):

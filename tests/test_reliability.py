@@ -540,3 +540,31 @@ def test_a_finished_folder_of_another_dataset_or_model_stops_before_training(min
     assert json.loads((out / "run.json").read_text())["dataset"]["id"] == other
     state = json.loads((out / "checkpoint-4" / "trainer_state.json").read_text())
     assert state["global_step"] == 4 and sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-4"]
+
+
+def test_a_parameter_gone_nan_stops_training_at_that_step(minari_dir, tmp_path):
+    """The parameter check: an update that leaves a NaN weight (here written by a callback after the third
+    optimizer step, as a broken optimizer or a bad all-reduce would) stops the run before the step is logged."""
+    from transformers import TrainerCallback, TrainingArguments
+
+    from hf_s4dm.data import DecisionTrajectoryCollator
+    from hf_s4dm.training import DecisionTrainer, TrainingDiverged
+
+    class PoisonAfterThirdUpdate(TrainerCallback):
+        def on_optimizer_step(self, args, state, control, model=None, **kwargs):
+            if state.global_step == 2:
+                with torch.no_grad():
+                    model.embed_state.weight[0, 0] = float("nan")
+
+    collator = DecisionTrajectoryCollator(from_minari(DATASET, progress=False), context_length=10,
+                                          max_ep_len=1000, env_id="Hopper-v5")  # fmt: skip
+    args = TrainingArguments(output_dir=str(tmp_path), max_steps=6, per_device_train_batch_size=4, save_steps=2,
+                             logging_steps=1, remove_unused_columns=False, use_cpu=True, disable_tqdm=True,
+                             report_to="none", logging_nan_inf_filter=False)  # fmt: skip
+    trainer = DecisionTrainer(model=_hopper_model().train(), args=args, train_dataset=collator.segments(24),
+                              data_collator=collator, callbacks=[PoisonAfterThirdUpdate()])  # fmt: skip
+    with pytest.raises(TrainingDiverged, match=r"diverged at step 3: the optimizer step left 1 of \d+ values of "
+                                               rf"parameter embed_state\.weight NaN.*{tmp_path}/checkpoint-2"):  # fmt: skip
+        trainer.train()
+    assert sorted(p.name for p in tmp_path.glob("checkpoint-*")) == ["checkpoint-2"]
+    assert [h["step"] for h in trainer.state.log_history if "loss" in h] == [1, 2]
