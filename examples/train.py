@@ -80,7 +80,7 @@ class ModelArguments:
         default=None, metadata={"help": "S4DM: SSM state size N (default 64; seed 000 grid 128, 256; preset 256)"}
     )
     mode: str | None = field(
-        default=None, metadata={"help": "S4DM: diag (S4D; the default) | dplr (S4, HiPPO-LegS; --seed_preset)"}
+        default=None, metadata={"help": "S4DM: dplr (S4, HiPPO-LegS; the default) | diag (S4D)"}
     )
     init: str | None = field(default=None, metadata={"help": "S4DM: A init; legs, or lin | inv for diag"})
     token_layout: str = field(default="interleaved", metadata={"help": "S4DM: interleaved (R, s, a) | fused"})
@@ -115,10 +115,10 @@ class ModelArguments:
     )
 
 
-# The main job's S4DM is S4D (diagonal, zero-order hold, LegS init): on 200 hopper-medium episodes and 2000
-# steps at lr 1e-3 it reached 1258 (data mean 1198) where dplr (S4 proper) reached 461 (results/quality).
-# --mode dplr or --seed_preset give S4 proper.
-DEFAULT_S4DM_MODE = "diag"
+# The main job's S4DM is S4 proper (dplr, HiPPO-LegS), the seed's: on 200 hopper-medium episodes, 2000 steps
+# at lr 1e-3, seed 42, acting over its 20-step training window, it returned 1888 (S4D diag: 1214; data mean
+# 1198); results/quality/context.md. --mode diag gives S4D.
+DEFAULT_S4DM_MODE = "dplr"
 
 # ModelArguments fields that are config attributes of the same name: with --init_from they come from the
 # checkpoint, and a command-line value that differs from it is an error. The initialisation settings (--init,

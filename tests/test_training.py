@@ -400,7 +400,7 @@ def test_main_job_small_version(tmp_path, monkeypatch, capsys):
     data = minari.load_dataset(dataset_id)
     mean = float(np.mean([ep.rewards.sum() for ep in data.iterate_episodes()]))
     assert final["data_return_mean"] == pytest.approx(mean) and final["env_id"] == "Hopper-v5"
-    assert AutoModel.from_pretrained(out).config.mode == "diag"
+    assert AutoModel.from_pretrained(out).config.mode == "dplr"
     printed = capsys.readouterr().out
     assert f"return {final['return_mean']:.1f} ± " in printed and f"mean return {mean:.1f}" in printed
 
