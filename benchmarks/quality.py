@@ -252,7 +252,7 @@ def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
     for line in (out / "rollouts.jsonl").read_text().splitlines():
         rec = json.loads(line)
         evaluations.append({
-            "step": rec["step"], "target_return": rec["target_return"],
+            "step": rec["step"], "target_return": rec["target_return"], "context": rec.get("context"),
             "target_index": targets.index(float(rec["target_return"])), "max_episode_steps": rec["max_episode_steps"],
             "episodes": [{k: e[k] for k in ("seed", "episode_return", "length", "success", "first_success_step",
                                              "fault")} for e in rec["episodes"]],
