@@ -117,7 +117,8 @@ class ModelArguments:
 
 # The main job's S4DM is S4 proper (dplr, HiPPO-LegS), the seed's: on 200 hopper-medium episodes, 2000 steps
 # at lr 1e-3, seed 42, acting over its 20-step training window, it returned 1888 (S4D diag: 1214; data mean
-# 1198); results/quality/context.md. --mode diag gives S4D.
+# 1198); results/quality/context.md. At seed 0 the order was the other way at lr 1e-4 / 3e-4 (results/quality):
+# the choice is open until the lr suite's seeds settle it. --mode diag gives S4D.
 DEFAULT_S4DM_MODE = "dplr"
 
 # ModelArguments fields that are config attributes of the same name: with --init_from they come from the
