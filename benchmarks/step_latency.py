@@ -6,11 +6,17 @@ Both models at hidden 128, 3 layers (DT: 1 head). For each episode position t it
 recurrent `step` with its cache already advanced to t, DT over its last K = 20 steps, and DT over the whole
 history (t + 1 steps). Everything runs in one process, and S4DM and DT K = 20 are timed in alternating calls,
 so the printed ratios hold even where absolute times drift on a shared machine.
+
+`step` compiles its graph on the first call of a rollout for each batch size (see hf_s4dm/ssm/ssm_compile.py);
+that first call is timed on its own and printed as "first call". Inductor keeps what it compiled on disk, so a
+second run of this script compiles much faster; `TORCHINDUCTOR_CACHE_DIR=$(mktemp -d)` gives the cold cost.
+HF_S4DM_COMPILE=0 times the eager step.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import torch
@@ -56,6 +62,16 @@ def dt_call(model: DecisionTransformerModel, B: int, L: int, device: torch.devic
     return lambda: model(**batch)
 
 
+def first_call(model: S4DecisionModel, B: int, device: torch.device) -> float:
+    """Seconds of a rollout's first `step` call: it compiles the step for this batch size (once per process)."""
+    s, r = torch.randn(B, STATE_DIM, device=device), torch.randn(B, 1, device=device)
+    start = time.perf_counter()
+    model.step(s, r, torch.zeros(B, dtype=torch.long, device=device))
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - start
+
+
 def s4_call(model: S4DecisionModel, B: int, t: int, device: torch.device):
     """A `step` call at position t: the cache is advanced through t steps first (not timed)."""
     s, r = torch.randn(B, STATE_DIM, device=device), torch.randn(B, 1, device=device)
@@ -72,11 +88,8 @@ def s4_call(model: S4DecisionModel, B: int, t: int, device: torch.device):
 
 
 def _copy(cache):
-    if cache is None:
-        return None
-    return type(cache)(
-        layer_states=list(cache.layer_states), prev_timesteps=cache.prev_timesteps, steps=cache.steps
-    )
+    """The cache at step t again (`step` advances the one it is given)."""
+    return None if cache is None else dataclasses.replace(cache)
 
 
 def main() -> None:
@@ -109,6 +122,7 @@ def main() -> None:
         print(header)
         with torch.inference_mode():
             for B in args.batch:
+                print(f"{'S4DM ' + mode:<10}{B:>4}  first call (compiles the step): {first_call(s4, B, device):.1f} s")
                 for t in args.t:
                     t_s4, t_k = timed_interleaved(
                         [s4_call(s4, B, t, device), dt_call(dt, B, min(K, t + 1), device)],

@@ -7,7 +7,9 @@ one environment step per call with constant work, and reproduces `forward` over 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -18,7 +20,7 @@ from transformers.utils import ModelOutput
 
 from .configuration_s4dm import S4DecisionConfig
 from .remote_code import RemoteCodeMixin
-from .ssm import S4Block
+from .ssm import S4Block, compiled, pack, recurrence, unpack, zero_state
 
 
 @dataclass
@@ -39,12 +41,18 @@ class S4DecisionOutput(ModelOutput):
 
 @dataclass
 class S4DecisionCache:
-    """Recurrent state carried between `S4DecisionModel.step` calls: one SSM state per block, and the
-    timesteps of the previous call (the action token of step t-1 is fed with step t-1's time embedding)."""
+    """What `S4DecisionModel.step` carries from one call to the next, for one rollout: every block's SSM state
+    (layer_states (n_layer, 2, B, H/bl, N/2, bl) float64: the re and im planes of the modes, see
+    ssm/ssm_step_real.py), the previous call's timesteps and time embedding (the action token of step t-1
+    carries step t-1's time), the weights the rollout acts with (read once, at its start) and the function that
+    runs the step (compiled for this batch size, device and dtype, or eager)."""
 
-    layer_states: list
+    layer_states: torch.Tensor
     prev_timesteps: torch.LongTensor | None = None
     steps: int = 0
+    prev_time: torch.Tensor | None = None
+    weights: _StepWeights | None = None
+    run: Callable | None = None
 
 
 class S4DecisionPreTrainedModel(RemoteCodeMixin, PreTrainedModel):
@@ -311,9 +319,7 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         if cache is None:
             if prev_actions is not None:
                 raise ValueError("step: prev_actions must be None on the first call (cache=None)")
-            # a new rollout: every step matrix is rebuilt from the weights as they are now (ssm_step_cache)
-            self._step_embedding_cache = None
-            cache = S4DecisionCache(layer_states=[blk.default_state(B, states.device) for blk in self.blocks])
+            cache = self._new_cache(B, states.device)  # a new rollout: the step matrices are rebuilt
         elif prev_actions is None:
             raise ValueError(
                 "step: prev_actions (the action taken at the previous step) is required after step 0"
@@ -323,46 +329,154 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
                 f"step: prev_actions must be (B, act_dim={cfg.act_dim}), got {tuple(prev_actions.shape)}"
             )
 
-        # a_{t-1}, R_t and s_t embedded by one matmul (block-diagonal weight), without their time embeddings
         first = cache.prev_timesteps is None
-        W, bias = self._step_embedding()  # (3H, act_dim + 1 + state_dim), (3H,)
-        a_prev = prev_actions if not first else states.new_zeros(B, cfg.act_dim)  # (B, act_dim)
-        E = F.linear(torch.cat([a_prev, returns_to_go, states], dim=-1), W, bias).view(B, 3, -1)  # (B, 3, H)
-        if cfg.token_layout == "interleaved":
-            if first:
-                x = E[:, 1:] + self.embed_timestep(timesteps)[:, None]  # (B, 2, H) R_0, s_0
-            else:  # a_{t-1} closes the previous step, with step t-1's time embedding
-                times = torch.stack([cache.prev_timesteps, timesteps, timesteps], dim=1)  # (B, 3)
-                x = E + self.embed_timestep(times)  # (B, 3, H)
-        else:  # fused: R_t + s_t + a_{t-1} with one time embedding; no a_{-1} (not even its bias) at step 0
-            x = (E[:, 1] + E[:, 2] if first else E.sum(1)) + self.embed_timestep(timesteps)  # (B, H)
-            x = x[:, None]  # (B, 1, H)
-
-        # the step's tokens go through each block as one run: position-wise work once, the recurrence per token
-        ln = self.embed_ln
-        if isinstance(ln, nn.LayerNorm):
-            x = F.layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)  # (B, c, H), c = 1..3
-        last = len(self.blocks) - 1
-        for i, block in enumerate(self.blocks):
-            # the last block reads out only the last token: s_t (interleaved) or the fused step token
-            x, cache.layer_states[i] = block._step(x, cache.layer_states[i], last_only=i == last)  # (B, c, H)
-        x = self.final_ln(x[:, -1])  # (B, H)
+        if first:  # no a_{-1} yet: a zero placeholder, which `keep` = 0 takes out of the sums and the SSMs
+            prev_actions = states.new_zeros(B, cfg.act_dim)
+        w = cache.weights
+        # contiguous inputs: a compiled graph is specialised on strides too (a view of a batch would recompile it)
+        args = (prev_actions.contiguous(), returns_to_go.contiguous(), states.contiguous(),
+                timesteps.contiguous(), cache.prev_time, w.keep[0 if first else 1], cache.layer_states, w)  # fmt: skip
+        if cache.run is None:  # compiled once per input signature (batch size, device, dtype), or eager
+            cache.run = _STEP.specialise(states.device, args)
+        action, cache.prev_time, cache.layer_states = cache.run(*args)
         cache.prev_timesteps = timesteps
         cache.steps += 1
-        return self.predict_action(x), cache
+        return action, cache
 
-    def _step_embedding(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The action, return and state embeddings as one block-diagonal linear map, built at the start of each
-        rollout (and again if the signature shows a change mid-rollout): weight (3H, act_dim + 1 + state_dim),
-        bias (3H,)."""
-        parts = (self.embed_action, self.embed_return, self.embed_state)
-        signature = tuple((p.data_ptr(), p._version) for m in parts for p in (m.weight, m.bias))
-        cached = getattr(self, "_step_embedding_cache", None)
-        if cached is None or cached[0] != signature:
-            W = torch.block_diag(*(m.weight.detach() for m in parts))  # (3H, act_dim + 1 + state_dim)
-            bias = torch.cat([m.bias.detach() for m in parts])  # (3H,)
-            cached = self._step_embedding_cache = (signature, W, bias)
-        return cached[1], cached[2]
+    def _new_cache(self, batch_size: int, device: torch.device) -> S4DecisionCache:
+        """A rollout's start: zero states, and the weights as they are now, every step matrix rebuilt from
+        them (fused AdamW and `param.data` writes leave `_version` alone; see ssm/ssm_step_cache.py)."""
+        weights = _StepWeights.build(self)
+        H, N = self.hidden_size, self.config.d_state
+        return S4DecisionCache(
+            layer_states=torch.stack([torch.stack(zero_state(batch_size, H, N, device)) for _ in self.blocks]),
+            prev_time=weights.keep[0].new_zeros(batch_size, H),
+            weights=weights,
+        )
+
+
+# ---------------------------------------------------------------------- the recurrent step as one graph
+class _StepSpec(NamedTuple):
+    """The architecture's constants that the step's graph is specialised on."""
+
+    layout: str
+    prenorm: bool
+    activation: str
+    action_tanh: bool
+    eps: float
+
+
+class _StepWeights(NamedTuple):
+    """The weights one rollout acts with, taken at its start (`S4DecisionModel._new_cache`) and laid out as the
+    graph reads them: the blocks' weights stacked along a leading n_layer dimension, so that the graph has few
+    input tensors (Dynamo checks each one on every call). Model dtype unless noted."""
+
+    embed_w: torch.Tensor  # (3H, act_dim + 1 + state_dim) the a, R and s embeddings as one block-diagonal map
+    embed_b: torch.Tensor  # (3H,)
+    time: torch.Tensor  # (max_ep_len, H) the timestep embedding (the parameter itself)
+    embed_ln: torch.Tensor | None  # (2, H) embed_ln's weight and bias, None without it
+    ssm: torch.Tensor  # (n_layer, 6 + 4r, H/bl, N/2, bl) float64 each S4 layer's transition (ssm_step_real.pack)
+    ssm_D: torch.Tensor  # (n_layer, H) float64 the skip terms D
+    norm: torch.Tensor  # (n_layer, 2, H) each block's layer norm weight and bias
+    out_w: torch.Tensor  # (n_layer, 2H, H) each block's output_linear, before the GLU
+    out_b: torch.Tensor  # (n_layer, 2H)
+    final_ln: torch.Tensor | None  # (2, H) final_ln's weight and bias, None without it
+    head_w: torch.Tensor  # (act_dim, H) predict_action
+    head_b: torch.Tensor  # (act_dim,)
+    keep: tuple[torch.Tensor, torch.Tensor]  # () zero and one: the first step's `keep`, and every later one's
+    spec: _StepSpec
+
+    @classmethod
+    @torch.no_grad()
+    def build(cls, model: S4DecisionModel) -> _StepWeights:
+        cfg = model.config
+        parts = (model.embed_action, model.embed_return, model.embed_state)
+        blocks = model.blocks
+
+        def ln(m: nn.Module) -> torch.Tensor | None:
+            return torch.stack([m.weight, m.bias]) if isinstance(m, nn.LayerNorm) else None
+
+        ssm, ssm_D = pack([blk.layer.real_transition() for blk in blocks])
+        head = model.predict_action[0]
+        return cls(
+            embed_w=torch.block_diag(*(m.weight for m in parts)),
+            embed_b=torch.cat([m.bias for m in parts]),
+            time=model.embed_timestep.weight.detach(),
+            embed_ln=ln(model.embed_ln),
+            ssm=ssm,
+            ssm_D=ssm_D,
+            norm=torch.stack([torch.stack([blk.norm.weight, blk.norm.bias]) for blk in blocks]),
+            out_w=torch.stack([blk.output_linear.weight for blk in blocks]),
+            out_b=torch.stack([blk.output_linear.bias for blk in blocks]),
+            final_ln=ln(model.final_ln),
+            head_w=head.weight.detach().clone(),
+            head_b=head.bias.detach().clone(),
+            keep=(head.weight.new_zeros(()), head.weight.new_ones(())),
+            spec=_StepSpec(cfg.token_layout, cfg.prenorm, cfg.activation, cfg.action_tanh, cfg.layer_norm_epsilon),
+        )
+
+
+_ACTIVATIONS = {"gelu": F.gelu, "relu": F.relu, "silu": F.silu, "tanh": torch.tanh, "identity": lambda y: y}
+
+
+def _layer_norm(x: torch.Tensor, ln: torch.Tensor | None, eps: float) -> torch.Tensor:
+    """Layer norm over the last dimension with ln = (weight, bias) (2, H); identity for ln = None."""
+    return x if ln is None else F.layer_norm(x, ln.shape[-1:], ln[0], ln[1], eps)
+
+
+def recurrent_step(
+    prev_actions: torch.Tensor,
+    returns_to_go: torch.Tensor,
+    states: torch.Tensor,
+    timesteps: torch.LongTensor,
+    prev_time: torch.Tensor,
+    keep: torch.Tensor,
+    layer_states: torch.Tensor,
+    w: _StepWeights,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One environment step of S4DM as one graph: the embeddings, every block (its SSM as the recurrence of
+    ssm/ssm_step_real.py) and the action head, in eval mode (no dropout). `forward` is its reference.
+
+    prev_actions (B, act_dim) a_{t-1}, returns_to_go (B, 1), states (B, state_dim), timesteps (B,),
+    prev_time (B, H) the previous step's time embedding; keep () is 0 at a rollout's first step (there is no
+    a_{-1}) and 1 after; layer_states (n_layer, 2, B, H/bl, N/2, bl); w the rollout's weights. Returns (action_preds (B, act_dim), this
+    step's time embedding (B, H), the new layer states).
+    """
+    B, spec = states.shape[0], w.spec
+    inputs = torch.cat([prev_actions, returns_to_go, states], dim=-1)  # (B, act_dim + 1 + state_dim)
+    E = F.linear(inputs, w.embed_w, w.embed_b).view(B, 3, -1)  # (B, {a_{t-1}, R_t, s_t}, H)
+    time = F.embedding(timesteps, w.time)  # (B, H)
+    if spec.layout == "interleaved":
+        # (a_{t-1}, R_t, s_t): a_{t-1} closes step t-1 and carries t-1's time
+        x = E + torch.stack([prev_time, time, time], dim=1)  # (B, 3, H)
+        # At a rollout's first step the a_{-1} token feeds zeros into every SSM: from the zero state a zero
+        # input changes neither the state nor the later tokens' outputs, so this is the run (R_0, s_0).
+        token_keep = torch.stack([keep, torch.ones_like(keep), torch.ones_like(keep)])[:, None]  # (3, 1)
+    else:  # fused: R_t + s_t + a_{t-1} with one time embedding; no a_{-1} (not even its bias) at step 0
+        x = (E[:, 0] * keep + E[:, 1] + E[:, 2] + time)[:, None]  # (B, 1, H)
+        token_keep = None
+    x = _layer_norm(x, w.embed_ln, spec.eps)  # (B, c, H)
+
+    last = w.ssm.shape[0] - 1
+    new_states = []
+    for i in range(last + 1):
+        z = _layer_norm(x, w.norm[i], spec.eps) if spec.prenorm else x  # (B, c, H)
+        if token_keep is not None:
+            z = z * token_keep
+        # the last block reads out only its last token: s_t (interleaved) or the fused step token
+        y, (state_re, state_im) = recurrence(unpack(w.ssm[i], w.ssm_D[i]), z, layer_states[i], i == last)
+        new_states.append(torch.stack([state_re, state_im]))
+        y = _ACTIVATIONS[spec.activation](y)  # (B, c_out, H)
+        y = F.glu(F.linear(y, w.out_w[i], w.out_b[i]), dim=-1)  # (B, c_out, 2H) -> (B, c_out, H)
+        x = y + (x[:, -1:] if i == last else x)  # residual
+        if not spec.prenorm:
+            x = _layer_norm(x, w.norm[i], spec.eps)
+    x = _layer_norm(x[:, -1], w.final_ln, spec.eps)  # (B, H)
+    action = F.linear(x, w.head_w, w.head_b)  # (B, act_dim)
+    return (torch.tanh(action) if spec.action_tanh else action), time, torch.stack(new_states)
+
+
+_STEP = compiled(recurrent_step, "S4DecisionModel.step")
 
 
 __all__ = ["S4DecisionModel", "S4DecisionOutput", "S4DecisionCache", "S4DecisionPreTrainedModel"]

@@ -6,16 +6,25 @@ copied flat into `trust_remote_code` checkpoints.
 """
 
 from .ssm_block import S4Block
+from .ssm_compile import CompiledFunction, compiled
 from .ssm_kernel_diag import S4DKernel
 from .ssm_kernel_dplr import S4DPLRKernel
 from .ssm_layer import S4Layer
 from .ssm_optim import register_ssm_parameter, ssm_parameter_groups
+from .ssm_step_real import RealTransition, pack, recurrence, unpack, zero_state
 
 __all__ = [
+    "CompiledFunction",
+    "RealTransition",
     "S4Block",
     "S4DKernel",
     "S4DPLRKernel",
     "S4Layer",
     "register_ssm_parameter",
+    "compiled",
+    "pack",
+    "recurrence",
     "ssm_parameter_groups",
+    "unpack",
+    "zero_state",
 ]

@@ -98,19 +98,6 @@ class S4Block(nn.Module):
         out = self._step_tail(y, x[:, None] if single else x)  # (B, c, H)
         return (out[:, 0] if single else out), state
 
-    def _step(
-        self, x: torch.Tensor, state: torch.Tensor, last_only: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The unchecked hot path of `step` for a run x (B, c, H) float32 or float64 -> (y (B, c, H), or (B, 1, H)
-        for the last token only with `last_only`; new state)."""
-        z = (
-            F.layer_norm(x, self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps)
-            if self.prenorm
-            else x
-        )
-        y, state = self.layer._step(z, state, last_only)  # (B, c_out, H)
-        return self._step_tail(y, x[:, -1:] if last_only else x), state
-
     def _step_tail(self, y: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         """`_after_ssm` in eval mode with fewer kernel launches: y, residual (B, c, H) -> (B, c, H)."""
         if isinstance(self.activation, nn.GELU) and self.activation.approximate == "none":

@@ -10,6 +10,7 @@ from .ssm_kernel_diag import S4DKernel
 from .ssm_kernel_dplr import S4DPLRKernel
 from .ssm_step_cache import StepCache
 from .ssm_step_closed_form import build_closed_form, run_closed_form
+from .ssm_step_real import RealTransition, real_transition
 
 MODES = ("dplr", "diag")
 INITS = {"dplr": ("legs",), "diag": ("lin", "inv", "legs")}
@@ -145,3 +146,11 @@ class S4Layer(nn.Module):
         if cf is None:
             cf = runs[key] = build_closed_form(self.kernel.transition(self.D), *key)
         return run_closed_form(cf, u, state)
+
+    @torch.no_grad()
+    def real_transition(self) -> RealTransition:
+        """The per-token transition in the real layout of the compiled step (ssm_step_real), rebuilt from the
+        parameters as they are now: call it at a rollout's start."""
+        self._check_recurrent()
+        self.kernel.setup_step(force=True)
+        return real_transition(self.kernel.transition(self.D))
