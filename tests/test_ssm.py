@@ -336,3 +336,24 @@ def test_a_run_of_tokens_equals_single_token_steps(mode: str, init: str) -> None
         last_ref = y_ref[:, [min(start + c, 40) - 1 for start in range(0, 40, c)]]
         assert (torch.cat(lasts, dim=1) - last_ref).abs().max().item() <= 1e-5
         assert (s - ref).abs().max().item() <= 1e-10 * max(1.0, ref.abs().max().item())
+
+
+@pytest.mark.parametrize("mode,init", MODES[:2])
+def test_a_rollout_start_rebuilds_the_step_only_after_a_change(mode: str, init: str) -> None:
+    """`default_state` compares the parameters' values with those the step matrices were built from: unchanged
+    weights keep them (the dplr discretisation costs ~1 s a layer at H = 128), a `.data` write, which no
+    version counter sees, rebuilds them."""
+    torch.manual_seed(15)
+    layer = S4Layer(4, d_state=16, mode=mode, init=init, l_max=64)
+    layer.default_state(1)
+    built = layer.kernel._step.tensors
+    layer.default_state(1)
+    assert layer.kernel._step.tensors is built
+    version = layer.kernel.log_dt._version
+    layer.kernel.log_dt.data[0] += 1e-3
+    assert layer.kernel.log_dt._version == version  # invisible to the signature
+    layer.default_state(1)
+    assert layer.kernel._step.tensors is not built
+    u = torch.randn(1, 64, 4)
+    with torch.no_grad():
+        assert (run_steps(layer, u) - layer(u)).abs().max().item() <= 1e-4

@@ -85,10 +85,11 @@ class S4DKernel(nn.Module):
         """Discretise once for `step`: the per-token transition x_t = dA x_{t-1} + dB u_t, y_t = 2 Re(C x_t).
 
         Kept in complex128: its O(H·N) numbers are few, and rounding dA to complex64 would drift the phase of
-        dA^t by t·1e-7 over long episodes. Does nothing when the parameters have not changed since the last
-        call, unless `force` (needed only after writes through `param.data`).
+        dA^t by t·1e-7 over long episodes. Does nothing when the parameter signature is unchanged since the
+        last call; with `force` (every rollout's start, see ssm_step_cache) only when the parameters' values are
+        unchanged too.
         """
-        if self._step.fresh(self) and not force:
+        if self._step.fresh(self) and (not force or self._step.same_values(self)):
             return
         _, dA, dB = self._discrete()  # (H, N/2) each
         C = torch.view_as_complex(self.C).to(torch.complex128)  # (H, N/2)

@@ -126,10 +126,10 @@ class S4DPLRKernel(nn.Module):
     def setup_step(self, force: bool = False) -> None:
         """Discretise once for `step`: the bilinear step as diagonal plus rank 2, and the true C (complex128).
 
-        Does nothing when the parameters have not changed since the last call, unless `force` (needed only
-        after writes through `param.data`, which no version counter sees).
+        Does nothing when the parameter signature is unchanged since the last call; with `force` (every rollout's
+        start, see ssm_step_cache) only when the parameters' values are unchanged too.
         """
-        if self._step.fresh(self) and not force:
+        if self._step.fresh(self) and (not force or self._step.same_values(self)):
             return
         dt, Lam, P, B, Ct = (t.to(torch.complex128) for t in self._ssm())
         dt = dt.real  # (H,)
