@@ -20,7 +20,7 @@ from transformers.utils import ModelOutput
 
 from .configuration_s4dm import S4DecisionConfig
 from .remote_code import RemoteCodeMixin
-from .ssm import S4Block, compiled, pack, recurrence, unpack, zero_state
+from .ssm import RealRun, S4Block, compiled, run, zero_state
 
 
 @dataclass
@@ -42,7 +42,7 @@ class S4DecisionOutput(ModelOutput):
 @dataclass
 class S4DecisionCache:
     """What `S4DecisionModel.step` carries from one call to the next, for one rollout: every block's SSM state
-    (layer_states (n_layer, 2, B, H/bl, N/2, bl) float64: the re and im planes of the modes, see
+    (layer_states (n_layer, 2, H/bl, B, N/2, bl) float64: the re and im planes of the modes, see
     ssm/ssm_step_real.py), the previous call's timesteps and time embedding (the action token of step t-1
     carries step t-1's time), the weights the rollout acts with (read once, at its start) and the function that
     runs the step (compiled for this batch size, device and dtype, or eager)."""
@@ -349,7 +349,7 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         weights = _StepWeights.build(self)
         H, N = self.hidden_size, self.config.d_state
         return S4DecisionCache(
-            layer_states=torch.stack([torch.stack(zero_state(batch_size, H, N, device)) for _ in self.blocks]),
+            layer_states=torch.stack([zero_state(batch_size, H, N, device) for _ in self.blocks]),
             prev_time=weights.keep[0].new_zeros(batch_size, H),
             weights=weights,
         )
@@ -375,8 +375,7 @@ class _StepWeights(NamedTuple):
     embed_b: torch.Tensor  # (3H,)
     time: torch.Tensor  # (max_ep_len, H) the timestep embedding (the parameter itself)
     embed_ln: torch.Tensor | None  # (2, H) embed_ln's weight and bias, None without it
-    ssm: torch.Tensor  # (n_layer, 6 + 4r, H/bl, N/2, bl) float64 each S4 layer's transition (ssm_step_real.pack)
-    ssm_D: torch.Tensor  # (n_layer, H) float64 the skip terms D
+    ssm: tuple[RealRun, ...]  # each S4 layer over this step's tokens, in closed form (ssm_step_real), float64
     norm: torch.Tensor  # (n_layer, 2, H) each block's layer norm weight and bias
     out_w: torch.Tensor  # (n_layer, 2H, H) each block's output_linear, before the GLU
     out_b: torch.Tensor  # (n_layer, 2H)
@@ -396,7 +395,8 @@ class _StepWeights(NamedTuple):
         def ln(m: nn.Module) -> torch.Tensor | None:
             return torch.stack([m.weight, m.bias]) if isinstance(m, nn.LayerNorm) else None
 
-        ssm, ssm_D = pack([blk.layer.real_transition() for blk in blocks])
+        c, last = cfg.tokens_per_step, len(blocks) - 1
+        ssm = tuple(blk.layer.real_run(c, last_only=i == last) for i, blk in enumerate(blocks))
         head = model.predict_action[0]
         return cls(
             embed_w=torch.block_diag(*(m.weight for m in parts)),
@@ -404,7 +404,6 @@ class _StepWeights(NamedTuple):
             time=model.embed_timestep.weight.detach(),
             embed_ln=ln(model.embed_ln),
             ssm=ssm,
-            ssm_D=ssm_D,
             norm=torch.stack([torch.stack([blk.norm.weight, blk.norm.bias]) for blk in blocks]),
             out_w=torch.stack([blk.output_linear.weight for blk in blocks]),
             out_b=torch.stack([blk.output_linear.bias for blk in blocks]),
@@ -434,12 +433,12 @@ def recurrent_step(
     layer_states: torch.Tensor,
     w: _StepWeights,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One environment step of S4DM as one graph: the embeddings, every block (its SSM as the recurrence of
-    ssm/ssm_step_real.py) and the action head, in eval mode (no dropout). `forward` is its reference.
+    """One environment step of S4DM as one graph: the embeddings, every block (its SSM over the step's tokens in
+    the closed form of ssm/ssm_step_real.py) and the action head, in eval mode (no dropout). `forward` is its reference.
 
     prev_actions (B, act_dim) a_{t-1}, returns_to_go (B, 1), states (B, state_dim), timesteps (B,),
     prev_time (B, H) the previous step's time embedding; keep () is 0 at a rollout's first step (there is no
-    a_{-1}) and 1 after; layer_states (n_layer, 2, B, H/bl, N/2, bl); w the rollout's weights. Returns (action_preds (B, act_dim), this
+    a_{-1}) and 1 after; layer_states (n_layer, 2, H/bl, B, N/2, bl); w the rollout's weights. Returns (action_preds (B, act_dim), this
     step's time embedding (B, H), the new layer states).
     """
     B, spec = states.shape[0], w.spec
@@ -457,15 +456,15 @@ def recurrent_step(
         token_keep = None
     x = _layer_norm(x, w.embed_ln, spec.eps)  # (B, c, H)
 
-    last = w.ssm.shape[0] - 1
+    last = len(w.ssm) - 1
     new_states = []
     for i in range(last + 1):
         z = _layer_norm(x, w.norm[i], spec.eps) if spec.prenorm else x  # (B, c, H)
         if token_keep is not None:
             z = z * token_keep
-        # the last block reads out only its last token: s_t (interleaved) or the fused step token
-        y, (state_re, state_im) = recurrence(unpack(w.ssm[i], w.ssm_D[i]), z, layer_states[i], i == last)
-        new_states.append(torch.stack([state_re, state_im]))
+        # (B, c_out, H): the last block reads out only its last token, s_t (interleaved) or the fused one
+        y, state = run(w.ssm[i], z, layer_states[i])
+        new_states.append(state)
         y = _ACTIVATIONS[spec.activation](y)  # (B, c_out, H)
         y = F.glu(F.linear(y, w.out_w[i], w.out_b[i]), dim=-1)  # (B, c_out, 2H) -> (B, c_out, H)
         x = y + (x[:, -1:] if i == last else x)  # residual

@@ -11,20 +11,18 @@ from .ssm_kernel_diag import S4DKernel
 from .ssm_kernel_dplr import S4DPLRKernel
 from .ssm_layer import S4Layer
 from .ssm_optim import register_ssm_parameter, ssm_parameter_groups
-from .ssm_step_real import RealTransition, pack, recurrence, unpack, zero_state
+from .ssm_step_real import RealRun, run, zero_state
 
 __all__ = [
     "CompiledFunction",
-    "RealTransition",
+    "RealRun",
     "S4Block",
     "S4DKernel",
     "S4DPLRKernel",
     "S4Layer",
     "register_ssm_parameter",
     "compiled",
-    "pack",
-    "recurrence",
+    "run",
     "ssm_parameter_groups",
-    "unpack",
     "zero_state",
 ]

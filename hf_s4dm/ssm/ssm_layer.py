@@ -10,7 +10,7 @@ from .ssm_kernel_diag import S4DKernel
 from .ssm_kernel_dplr import S4DPLRKernel
 from .ssm_step_cache import StepCache
 from .ssm_step_closed_form import build_closed_form, run_closed_form
-from .ssm_step_real import RealTransition, real_transition
+from .ssm_step_real import RealRun, real_run
 
 MODES = ("dplr", "diag")
 INITS = {"dplr": ("legs",), "diag": ("lin", "inv", "legs")}
@@ -148,9 +148,10 @@ class S4Layer(nn.Module):
         return run_closed_form(cf, u, state)
 
     @torch.no_grad()
-    def real_transition(self) -> RealTransition:
-        """The per-token transition in the real layout of the compiled step (ssm_step_real), rebuilt from the
-        parameters as they are now: call it at a rollout's start."""
+    def real_run(self, c: int, last_only: bool = False) -> RealRun:
+        """The closed form of a run of `c` tokens (only the last one's output with `last_only`) in the real
+        layout of the compiled step (ssm_step_real), checked against the parameters as they are now (rebuilt if
+        they changed): call it at a rollout's start."""
         self._check_recurrent()
         self.kernel.setup_step(force=True)
-        return real_transition(self.kernel.transition(self.D))
+        return real_run(build_closed_form(self.kernel.transition(self.D), c, last_only))

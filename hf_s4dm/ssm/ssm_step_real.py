@@ -1,21 +1,25 @@
-"""The SSM recurrence in real arithmetic, one token at a time: the SSM part of the compiled step.
+"""The closed form of a run of tokens (ssm_step_closed_form) in real arithmetic: the SSM part of the compiled step.
 
-Both kernels step their complex state x (M = N/2 modes per channel, one of each conjugate pair) with
-
-    x_t = Ā x_{t-1} + b u_t,   Ā x = d ⊙ x + Σ_i U_i <V_i, x>,   y_t = <c, x_t> + D u_t
-
-(ssm_step_closed_form.Transition; S4D: rank 0, S4 dplr: rank 2). Here x is held as two real planes, re and
+The complex state x (M = N/2 modes per channel, one of each conjugate pair) is held as two real planes, re and
 im, so that every product is an elementwise product or a sum over the modes, which Inductor can compile (it has
 no complex code generation):
 
     <v, x> = Σ_m Re v_m · Re x_m + Im v_m · Im x_m
     d ⊙ x  = (Re d · Re x - Im d · Im x,  Re d · Im x + Im d · Re x)
 
-Layout: the H channels are split into blocks of `block` (16 where H allows) and the channels of a block are the
-last dimension, (B, H / block, M, block). Sums over the modes are then vector additions across rows, not a
-horizontal reduction per channel, and Inductor keeps one block through all the step's tokens in a single loop
-over (batch, block). Float64 throughout: the 1e-4 forward/step contract at 8192 tokens needs d^t to hold its
-phase (a float32 d drifts), and Inductor generates float64 code.
+A run of c tokens u_0..u_{c-1} through one layer, from state x_0, is then (ssm_step_closed_form for the algebra)
+
+    y_j = <R_j, x_0> + Σ_k T_jk u_k                              (the readouts R_j = (Āᵀ)^(j+1) c)
+    x_c = d^c ⊙ x_0 + Σ_i <V_i, x_0> U_i + Σ_k u_k B_k            (Ā^c = d^c + U Vᵀ, B_k = Ā^(c-1-k) b)
+
+one pass of sums over x_0 and one elementwise pass that writes x_c: the state is read and written once, with no
+intermediate states.
+
+Layout: the H channels are split into blocks of `block` (16 where H allows), block-major, and a block's
+channels are the last dimension: (H/bl, B, M, bl). Sums over the modes are vector additions across rows, not a
+horizontal reduction per channel, and a block's precomputed matrices stay in cache across the batch. Float64
+throughout, as the complex128 closed form: a float32 d^c drifts in phase over long episodes and breaks the 1e-4
+forward/step contract at 8192 tokens.
 """
 
 from __future__ import annotations
@@ -24,96 +28,82 @@ from typing import NamedTuple
 
 import torch
 
-from .ssm_step_closed_form import Transition
+from .ssm_step_closed_form import ClosedForm
 
 
 def channel_block(d_model: int) -> int:
-    """Channels per block: 16 (two AVX-512 float64 vectors) where d_model allows, else the largest power of
-    two that divides it."""
+    """Channels per block: 16 (two AVX-512 float64 vectors) where d_model allows, else the largest power of two
+    that divides it."""
     return next(b for b in (16, 8, 4, 2, 1) if d_model % b == 0)
 
 
-def _blocked(z: torch.Tensor, block: int) -> torch.Tensor:
-    """(..., H, M) -> (..., H / block, M, block)."""
+def _blocked(z: torch.Tensor) -> torch.Tensor:
+    """(..., H, M) -> (..., H/bl, M, bl)."""
     *lead, H, M = z.shape
+    block = channel_block(H)
     return z.reshape(*lead, H // block, block, M).transpose(-1, -2).contiguous()
 
 
-class RealTransition(NamedTuple):
-    """The per-token transition as (re, im) planes, float64, blocked: d, b, c (2, H/bl, M, bl);
-    U, V (2, r, H/bl, M, bl); D (H,)."""
+class RealRun(NamedTuple):
+    """A run of c tokens through one layer, float64, in (re, im) planes of (H/bl, M, bl) each (r = low-rank
+    terms of Ā^c): `transition` (2r + 1, 2, ...) = [V, d^c, U], the map x_0 -> Ā^c x_0; `io` (c_out + c, 2, ...)
+    = [R, B], the readouts and the input vectors; T (c_out, c, H) the direct taps <c, Ā^(j-k) b> with D on the
+    diagonal. (Readouts and inputs in float32 would halve what a step reads, but Inductor's code for the mixed
+    dtypes ran 1.5x slower at batch 16.)"""
 
-    d: torch.Tensor
-    U: torch.Tensor
-    V: torch.Tensor
-    b: torch.Tensor
-    c: torch.Tensor
-    D: torch.Tensor
+    transition: torch.Tensor
+    io: torch.Tensor
+    T: torch.Tensor
 
 
-def real_transition(tr: Transition) -> RealTransition:
-    """`tr` (complex128: d, b, c (H, M); U, V (H, r, M)) in the layout of `recurrence`."""
-    block = channel_block(tr.d.shape[0])
-
-    def planes(z: torch.Tensor) -> torch.Tensor:  # (H, [r,] M) complex -> (2, [r,] H/bl, M, bl) float64
-        z = torch.stack([z.real, z.imag])  # (2, H, [r,] M)
-        if z.dim() == 4:
-            z = z.transpose(1, 2)  # (2, r, H, M)
-        return _blocked(z, block)
-
-    d, U, V, b, c = (planes(t) for t in (tr.d, tr.U, tr.V, tr.b, tr.c))
-    return RealTransition(d, U, V, b, c, D=tr.D.real.contiguous())
+def real_run(cf: ClosedForm) -> RealRun:
+    """`cf` (interleaved real views, channel-major matmuls) in the planes layout of `run`."""
+    H, rows, _ = cf.M1.shape
+    M, r, c_out = cf.dc.shape[-1], cf.rank, cf.c_out
+    c = rows - 2 * M
+    # M1's rows: the interleaved (re, im) state, then the c inputs; its columns: the c_out readouts, the r
+    # low-rank functionals V, then an identity block that passes u on (not needed here). M2's rows: U, then B.
+    sums = cf.M1[:, : 2 * M, : c_out + r].reshape(H, M, 2, c_out + r).permute(3, 2, 0, 1)  # (c_out + r, 2, H, M)
+    d = torch.view_as_real(cf.dc[:, 0]).permute(2, 0, 1)[None]  # (1, 2, H, M)
+    W = cf.M2.reshape(H, r + c, M, 2).permute(1, 3, 0, 2)  # (r + c, 2, H, M)
+    T = cf.M1[:, 2 * M :, :c_out].permute(2, 1, 0)  # (c_out, c, H)
+    return RealRun(
+        transition=_blocked(torch.cat([sums[c_out:], d, W[:r]])),
+        io=_blocked(torch.cat([sums[:c_out], W[r:]])),
+        T=T.contiguous(),
+    )
 
 
 def zero_state(batch_size: int, d_model: int, d_state: int, device: torch.device | str | None = None):
-    """Zero recurrent state: the re and im planes (B, H/bl, N/2, bl) float64 of one mode of each conjugate
-    pair (bl = `channel_block(d_model)`)."""
+    """Zero recurrent state (2, H/bl, B, N/2, bl) float64: the re and im planes of one mode of each conjugate
+    pair, in `channel_block(d_model)` channel blocks."""
     block = channel_block(d_model)
-    shape = (batch_size, d_model // block, d_state // 2, block)
-    return tuple(torch.zeros(shape, dtype=torch.float64, device=device) for _ in range(2))
+    shape = (2, d_model // block, batch_size, d_state // 2, block)
+    return torch.zeros(shape, dtype=torch.float64, device=device)
 
 
-def recurrence(
-    tr: RealTransition, u: torch.Tensor, x: tuple[torch.Tensor, torch.Tensor], last_only: bool = False
-) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-    """A run of tokens u (B, c, H) from state x = (re, im) -> (y (B, c, H) in u's dtype, or (B, 1, H) for the
-    last token only with `last_only`; the state after the run)."""
-    xr, xi = x  # (B, H/bl, M, bl) each
-    dr, di = tr.d[0], tr.d[1]  # (H/bl, M, bl)
-    B, n_blocks, _, block = xr.shape
-    c = u.shape[1]
-    ys = []
-    for k in range(c):
-        uk = u[:, k].reshape(B, n_blocks, 1, block).to(torch.float64)  # (B, H/bl, 1, bl)
-        new_r = dr * xr - di * xi + uk * tr.b[0]  # d ⊙ x + b u
-        new_i = dr * xi + di * xr + uk * tr.b[1]
-        for i in range(tr.U.shape[1]):  # + U_i <V_i, x>
-            g = (xr * tr.V[0, i] + xi * tr.V[1, i]).sum(2, keepdim=True)  # (B, H/bl, 1, bl)
-            new_r = new_r + g * tr.U[0, i]
-            new_i = new_i + g * tr.U[1, i]
-        xr, xi = new_r, new_i
-        if not last_only or k == c - 1:
-            y = (tr.c[0] * xr + tr.c[1] * xi).sum(2).reshape(B, -1)  # <c, x>  (B, H)
-            ys.append(y + tr.D * u[:, k].to(torch.float64))  # + D u
-    return torch.stack(ys, dim=1).to(u.dtype), (xr, xi)
+def run(r: RealRun, u: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A run of tokens u (B, c, H) from state x (2, H/bl, B, M, bl) -> (y (B, c_out, H) in u's dtype, the
+    state after the run)."""
+    c_out, c, _ = r.T.shape
+    rank = r.transition.shape[0] // 2
+    V, d, U = r.transition[:rank, :, :, None], r.transition[rank, :, :, None], r.transition[rank + 1 :, :, :, None]
+    R, Bk = r.io[:c_out, :, :, None], r.io[c_out:, :, :, None]  # planes (..., H/bl, 1, M, bl): broadcast over B
+    _, n_blocks, B, _, block = x.shape
+    xr, xi = x[0], x[1]  # (H/bl, B, M, bl)
+    uu = u.to(torch.float64).reshape(B, c, n_blocks, 1, block).permute(1, 2, 0, 3, 4)  # (c, H/bl, B, 1, bl)
 
+    def inner(v: torch.Tensor) -> torch.Tensor:  # <v, x_0> for a functional v (2, H/bl, 1, M, bl)
+        return (xr * v[0] + xi * v[1]).sum(2, keepdim=True)  # (H/bl, B, 1, bl)
 
-def pack(transitions: list[RealTransition]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Several layers' transitions as two tensors (a compiled graph pays per input tensor): the planes
-    (n_layer, 6 + 4r, H/bl, M, bl) = [d, U, V, b, c] and D (n_layer, H)."""
-    planes = [torch.cat([t.d, t.U.flatten(0, 1), t.V.flatten(0, 1), t.b, t.c]) for t in transitions]
-    return torch.stack(planes), torch.stack([t.D for t in transitions])
-
-
-def unpack(planes: torch.Tensor, D: torch.Tensor) -> RealTransition:
-    """One layer's transition from its rows of `pack`: planes (6 + 4r, H/bl, M, bl), D (H,)."""
-    r = (planes.shape[0] - 6) // 4
-    U, V = planes[2 : 2 + 2 * r], planes[2 + 2 * r : 2 + 4 * r]
-    return RealTransition(
-        d=planes[0:2],
-        U=U.unflatten(0, (2, r)),
-        V=V.unflatten(0, (2, r)),
-        b=planes[2 + 4 * r : 4 + 4 * r],
-        c=planes[4 + 4 * r :],
-        D=D,
-    )
+    new_r = d[0] * xr - d[1] * xi  # d^c ⊙ x_0
+    new_i = d[0] * xi + d[1] * xr
+    for i in range(rank):  # + Σ_i <V_i, x_0> U_i
+        g = inner(V[i])
+        new_r, new_i = new_r + g * U[i, 0], new_i + g * U[i, 1]
+    for k in range(c):  # + Σ_k u_k B_k
+        new_r, new_i = new_r + uu[k] * Bk[k, 0], new_i + uu[k] * Bk[k, 1]
+    T = r.T.reshape(c_out, c, n_blocks, 1, 1, block)
+    ys = [inner(R[j]) + sum(T[j, k] * uu[k] for k in range(c)) for j in range(c_out)]  # (H/bl, B, 1, bl) each
+    y = torch.stack(ys).reshape(c_out, n_blocks, B, block).permute(2, 0, 1, 3).reshape(B, c_out, -1)
+    return y.to(u.dtype), torch.stack([new_r, new_i])
