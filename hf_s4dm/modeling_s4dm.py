@@ -52,6 +52,7 @@ class S4DecisionCache:
     steps: int = 0
     prev_time: torch.Tensor | None = None
     weights: _StepWeights | None = None
+    keep: tuple[torch.Tensor, torch.Tensor] | None = None  # () 0 and 1: the first step's `keep`, the later ones'
     run: Callable | None = None
 
 
@@ -335,7 +336,7 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         w = cache.weights
         # contiguous inputs: a compiled graph is specialised on strides too (a view of a batch would recompile it)
         args = (prev_actions.contiguous(), returns_to_go.contiguous(), states.contiguous(),
-                timesteps.contiguous(), cache.prev_time, w.keep[0 if first else 1], cache.layer_states, w)  # fmt: skip
+                timesteps.contiguous(), cache.prev_time, cache.keep[0 if first else 1], cache.layer_states, w)  # fmt: skip
         if cache.run is None:  # compiled once per input signature (batch size, device, dtype), or eager
             cache.run = _STEP.specialise(states.device, args)
         action, cache.prev_time, cache.layer_states = cache.run(*args)
@@ -348,10 +349,12 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         them (fused AdamW and `param.data` writes leave `_version` alone; see ssm/ssm_step_cache.py)."""
         weights = _StepWeights.build(self)
         H, N = self.hidden_size, self.config.d_state
+        zero = weights.head_w.new_zeros(())
         return S4DecisionCache(
             layer_states=torch.stack([zero_state(batch_size, H, N, device) for _ in self.blocks]),
-            prev_time=weights.keep[0].new_zeros(batch_size, H),
+            prev_time=zero.new_zeros(batch_size, H),
             weights=weights,
+            keep=(zero, zero + 1),
         )
 
 
@@ -382,7 +385,6 @@ class _StepWeights(NamedTuple):
     final_ln: torch.Tensor | None  # (2, H) final_ln's weight and bias, None without it
     head_w: torch.Tensor  # (act_dim, H) predict_action
     head_b: torch.Tensor  # (act_dim,)
-    keep: tuple[torch.Tensor, torch.Tensor]  # () zero and one: the first step's `keep`, and every later one's
     spec: _StepSpec
 
     @classmethod
@@ -410,7 +412,6 @@ class _StepWeights(NamedTuple):
             final_ln=ln(model.final_ln),
             head_w=head.weight.detach().clone(),
             head_b=head.bias.detach().clone(),
-            keep=(head.weight.new_zeros(()), head.weight.new_ones(())),
             spec=_StepSpec(cfg.token_layout, cfg.prenorm, cfg.activation, cfg.action_tanh, cfg.layer_norm_epsilon),
         )
 

@@ -45,14 +45,13 @@ def _blocked(z: torch.Tensor) -> torch.Tensor:
 
 
 class RealRun(NamedTuple):
-    """A run of c tokens through one layer, float64, in (re, im) planes of (H/bl, M, bl) each (r = low-rank
-    terms of Ā^c): `transition` (2r + 1, 2, ...) = [V, d^c, U], the map x_0 -> Ā^c x_0; `io` (c_out + c, 2, ...)
-    = [R, B], the readouts and the input vectors; T (c_out, c, H) the direct taps <c, Ā^(j-k) b> with D on the
-    diagonal. (Readouts and inputs in float32 would halve what a step reads, but Inductor's code for the mixed
-    dtypes ran 1.5x slower at batch 16.)"""
+    """A run of c tokens through one layer, float64 (r = low-rank terms of Ā^c): planes (2r + 1 + c_out + c, 2,
+    H/bl, M, bl) = [V, d^c, U, R, B] as (re, im) planes: Ā^c = d^c + U Vᵀ, the readouts R and the input
+    vectors B; T (c_out, c, H) the direct taps <c, Ā^(j-k) b> with D on the diagonal. (Readouts and inputs in
+    float32 would halve what a step reads, but Inductor's code for the mixed dtypes ran 1.5x slower at
+    batch 16.)"""
 
-    transition: torch.Tensor
-    io: torch.Tensor
+    planes: torch.Tensor
     T: torch.Tensor
 
 
@@ -67,11 +66,8 @@ def real_run(cf: ClosedForm) -> RealRun:
     d = torch.view_as_real(cf.dc[:, 0]).permute(2, 0, 1)[None]  # (1, 2, H, M)
     W = cf.M2.reshape(H, r + c, M, 2).permute(1, 3, 0, 2)  # (r + c, 2, H, M)
     T = cf.M1[:, 2 * M :, :c_out].permute(2, 1, 0)  # (c_out, c, H)
-    return RealRun(
-        transition=_blocked(torch.cat([sums[c_out:], d, W[:r]])),
-        io=_blocked(torch.cat([sums[:c_out], W[r:]])),
-        T=T.contiguous(),
-    )
+    planes = torch.cat([sums[c_out:], d, W[:r], sums[:c_out], W[r:]])  # V, d^c, U, R, B
+    return RealRun(planes=_blocked(planes), T=T.contiguous())
 
 
 def zero_state(batch_size: int, d_model: int, d_state: int, device: torch.device | str | None = None):
@@ -86,9 +82,10 @@ def run(r: RealRun, u: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, tor
     """A run of tokens u (B, c, H) from state x (2, H/bl, B, M, bl) -> (y (B, c_out, H) in u's dtype, the
     state after the run)."""
     c_out, c, _ = r.T.shape
-    rank = r.transition.shape[0] // 2
-    V, d, U = r.transition[:rank, :, :, None], r.transition[rank, :, :, None], r.transition[rank + 1 :, :, :, None]
-    R, Bk = r.io[:c_out, :, :, None], r.io[c_out:, :, :, None]  # planes (..., H/bl, 1, M, bl): broadcast over B
+    rank = (r.planes.shape[0] - 1 - c_out - c) // 2
+    planes = r.planes[:, :, :, None]  # (..., 2, H/bl, 1, M, bl): broadcast over the batch
+    V, d, U = planes[:rank], planes[rank], planes[rank + 1 : 2 * rank + 1]
+    R, Bk = planes[2 * rank + 1 : 2 * rank + 1 + c_out], planes[2 * rank + 1 + c_out :]
     _, n_blocks, B, _, block = x.shape
     xr, xi = x[0], x[1]  # (H/bl, B, M, bl)
     uu = u.to(torch.float64).reshape(B, c, n_blocks, 1, block).permute(1, 2, 0, 3, 4)  # (c, H/bl, B, 1, bl)
