@@ -8,9 +8,9 @@ history (t + 1 steps). Everything runs in one process, and S4DM and DT K = 20 ar
 so the printed ratios hold even where absolute times drift on a shared machine.
 
 `step` compiles its graph on the first call of a rollout for each batch size (see hf_s4dm/ssm/ssm_compile.py);
-that first call is timed on its own and printed as "first call". Inductor keeps what it compiled on disk, so a
-second run of this script compiles much faster; `TORCHINDUCTOR_CACHE_DIR=$(mktemp -d)` gives the cold cost.
-HF_S4DM_COMPILE=0 times the eager step.
+that call is timed on its own, after the layers' discretisation (paid once per set of weights). Inductor keeps
+what it compiled on disk, so a second run of this script compiles faster; `TORCHINDUCTOR_CACHE_DIR=$(mktemp -d)`
+gives the cold cost. HF_S4DM_COMPILE=0 times the eager step.
 """
 
 from __future__ import annotations
@@ -62,14 +62,19 @@ def dt_call(model: DecisionTransformerModel, B: int, L: int, device: torch.devic
     return lambda: model(**batch)
 
 
-def first_call(model: S4DecisionModel, B: int, device: torch.device) -> float:
-    """Seconds of a rollout's first `step` call: it compiles the step for this batch size (once per process)."""
+def first_call(model: S4DecisionModel, B: int, device: torch.device) -> tuple[float, float]:
+    """Seconds to discretise every S4 layer for `step` (once per set of weights; dplr's C̃ -> C is the slow
+    part) and then of a rollout's first `step` call, which compiles the step for this batch size."""
+    start = time.perf_counter()
+    for block in model.blocks:
+        block.setup_step()
+    discretise = time.perf_counter() - start
     s, r = torch.randn(B, STATE_DIM, device=device), torch.randn(B, 1, device=device)
     start = time.perf_counter()
     model.step(s, r, torch.zeros(B, dtype=torch.long, device=device))
     if device.type == "cuda":
         torch.cuda.synchronize()
-    return time.perf_counter() - start
+    return discretise, time.perf_counter() - start
 
 
 def s4_call(model: S4DecisionModel, B: int, t: int, device: torch.device):
@@ -122,7 +127,8 @@ def main() -> None:
         print(header)
         with torch.inference_mode():
             for B in args.batch:
-                print(f"{'S4DM ' + mode:<10}{B:>4}  first call (compiles the step): {first_call(s4, B, device):.1f} s")
+                discretise, first = first_call(s4, B, device)
+                print(f"{'S4DM ' + mode:<10}{B:>4}  discretise {discretise:.1f} s, then first step() (compiles): {first:.1f} s")
                 for t in args.t:
                     t_s4, t_k = timed_interleaved(
                         [s4_call(s4, B, t, device), dt_call(dt, B, min(K, t + 1), device)],
