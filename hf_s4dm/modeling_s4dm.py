@@ -345,8 +345,9 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         return action, cache
 
     def _new_cache(self, batch_size: int, device: torch.device) -> S4DecisionCache:
-        """A rollout's start: zero states, and the weights as they are now, every step matrix rebuilt from
-        them (fused AdamW and `param.data` writes leave `_version` alone; see ssm/ssm_step_cache.py)."""
+        """A rollout's start: zero states, and the weights as they are now, every step matrix checked against
+        them by value and rebuilt where they changed (fused AdamW and `param.data` writes leave `_version`
+        alone; see ssm/ssm_step_cache.py)."""
         weights = _StepWeights.build(self)
         H, N = self.hidden_size, self.config.d_state
         zero = weights.head_w.new_zeros(())
