@@ -12,8 +12,9 @@ from tqdm.auto import tqdm
 
 
 def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mode: str = "dplr") -> dict:
-    """One episode; returns steps, episode return and mean milliseconds per `step` call. Raises ValueError for
-    an env id that is not a MuJoCo locomotion env or a `max_steps` below 1."""
+    """One episode; returns steps, episode return, mean milliseconds per `step` call after the first, and the
+    first call's seconds (it sets the step up and compiles it). Raises ValueError for an env id that is not a
+    MuJoCo locomotion env or a `max_steps` below 1."""
     from . import S4DecisionConfig, S4DecisionModel
     from .envs.specs import get_spec
 
@@ -32,7 +33,7 @@ def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mo
     model = S4DecisionModel(config).eval()
     obs, _ = env.reset(seed=seed)
     target = torch.tensor([[3600.0 / 1000.0]])  # DT's Hopper target return, divided by the return scale
-    cache, action, total, t, elapsed = None, None, 0.0, 0, 0.0
+    cache, action, total, t, elapsed, first = None, None, 0.0, 0, 0.0, 0.0
     with tqdm(total=max_steps, desc=f"S4DM step() in {env_id}", unit="step") as bar:
         while True:
             start = time.perf_counter()
@@ -43,7 +44,10 @@ def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mo
                 prev_actions=action,
                 cache=cache,
             )
-            elapsed += time.perf_counter() - start
+            if t == 0:  # the first call discretises the S4 layers and compiles the step (ssm/ssm_compile.py)
+                first = time.perf_counter() - start
+            else:
+                elapsed += time.perf_counter() - start
             obs, reward, terminated, truncated, _ = env.step(action[0].numpy().astype(np.float64))
             total += float(reward)
             target = target - float(reward) / 1000.0
@@ -52,7 +56,13 @@ def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mo
             if terminated or truncated:
                 break
     env.close()
-    return {"env_id": env_id, "steps": t, "return": total, "ms_per_step": 1000.0 * elapsed / t}
+    return {
+        "env_id": env_id,
+        "steps": t,
+        "return": total,
+        "ms_per_step": 1000.0 * (elapsed / (t - 1) if t > 1 else first),  # the calls after the first
+        "first_call_s": first,
+    }
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -69,6 +79,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 def _main(args: argparse.Namespace) -> int:
     r = run_demo(args.env, args.max_steps, args.seed, args.mode)
     print(
-        f"{r['env_id']}: {r['steps']} steps, return {r['return']:.1f}, {r['ms_per_step']:.3f} ms per step() call"
+        f"{r['env_id']}: {r['steps']} steps, return {r['return']:.1f}, {r['ms_per_step']:.3f} ms per step() call "
+        f"after the first (the first, which compiles the step: {r['first_call_s']:.1f} s)"
     )
     return 0
