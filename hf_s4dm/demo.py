@@ -80,6 +80,6 @@ def _main(args: argparse.Namespace) -> int:
     r = run_demo(args.env, args.max_steps, args.seed, args.mode)
     print(
         f"{r['env_id']}: {r['steps']} steps, return {r['return']:.1f}, {r['ms_per_step']:.3f} ms per step() call "
-        f"after the first (the first, which compiles the step: {r['first_call_s']:.1f} s)"
+        f"after the first (the first call, which sets the step up and compiles it: {r['first_call_s']:.1f} s)"
     )
     return 0
