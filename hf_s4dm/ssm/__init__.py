@@ -1,8 +1,9 @@
 """The S4 layer of S4DM: kernels (dplr = S4 with HiPPO-LegS and the Cauchy kernel; diag = S4D), the causal
-FFT convolution and its recurrence, the residual block, and the optimizer groups of the SSM parameters.
+FFT convolution and its recurrence (complex, and the real form the compiled step runs), the residual block,
+the optimizer groups of the SSM parameters, and compiling a step with an eager fallback.
 
-Files here import only torch, numpy, math, typing and each other (single-level relative imports): they are
-copied flat into `trust_remote_code` checkpoints.
+Files here import only torch, numpy, the standard library and each other (single-level relative imports): they
+are copied flat into `trust_remote_code` checkpoints.
 """
 
 from .ssm_block import S4Block
