@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     args = parser.parse_args(argv)
     torch.manual_seed(args.seed)
     if args.checkpoint:
-        from hf_s4dm.evaluation_cli import load_checkpoint
+        from hf_s4dm.evaluation import load_checkpoint
 
         model = load_checkpoint(args.checkpoint)
     else:

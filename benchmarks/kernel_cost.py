@@ -12,7 +12,7 @@ import time
 
 import torch
 
-from hf_s4dm.ssm import S4DKernel, S4DPLRKernel
+from hf_s4dm.models.s4dm.ssm import S4DKernel, S4DPLRKernel
 
 
 def timed(fn, repeats: int = 3) -> float:

@@ -5,7 +5,7 @@
     python benchmarks/long_horizon.py --report-only         # redraw the table and plot from results.jsonl
 
 For each horizon T it records a DelayedCredit-T{T}-v0 dataset with `collect` (the env's behaviour policy,
-which answers right about half the time), then trains with `examples/train.py` (the real Trainer) and
+which answers right about half the time), then trains with `hf_s4dm.training.train` (the real Trainer, as examples/train.py) and
 evaluates in the env at target return 1:
 
     s4dm     S4DM (S4D, fused tokens), trained on whole episodes by FFT convolution, acting with `step` (recurrent)
@@ -13,7 +13,7 @@ evaluates in the env at target return 1:
              blocks (`embed_layer_norm=False, prenorm=False`; see benchmarks/long_horizon_probe.py)
     s4dm-n256-noln-warm   a length curriculum: s4dm-n256-noln trained at T / 10 (its run of the same seed,
              reused when its checkpoint is in runs/), then trained on at T from that checkpoint
-             (`examples/train.py --init_from`; the timestep embedding grows, the T / 10 run's state
+             (`hf-s4dm train --init_from`; the timestep embedding grows, the T / 10 run's state
              normalisation is kept); its training time is both stages'
     s4dm-n256-noln-stretch   the same curriculum with the T / 10 model's S4 step sizes Δ divided by 10 at the
              start of the second stage (`--init_time_scale 10`), so its memory spans the 10x longer episode
@@ -44,18 +44,18 @@ import sys
 import time
 from pathlib import Path
 
+from hf_s4dm.data.long_horizon import DELAYED_CREDIT_EPISODES, behavior_dataset
+
 ROOT = Path(__file__).resolve().parents[1]
-TRAIN = ROOT / "examples" / "train.py"
 MODELS = ("s4dm", "s4dm-n256-noln", "s4dm-n256-noln-warm", "s4dm-n256-noln-stretch", "dt20", "dt20-lr1e-2", "dtlong", "dtlong-lr1e-2", "bc")
 DEFAULT_MODELS = ("s4dm", "s4dm-n256-noln", "s4dm-n256-noln-stretch", "dt20", "dtlong", "bc")
 GRAPH = "GraphShortestPath-v0"
 
-# Child process: import examples/train.py and run its main, then add the run's wall time and peak memory.
+# Child process: hf_s4dm.training.train's main (what examples/train.py runs), then add the run's wall time and peak memory.
 _CHILD = """
-import json, os, resource, sys, time
+import json, resource, sys, time
+from hf_s4dm.training import train
 argv, out = json.loads(sys.argv[1]), sys.argv[2]
-sys.path.insert(0, os.path.dirname(sys.argv[3]))  # a real module, so the Trainer can pickle its arguments
-import train
 start = time.perf_counter()
 metrics = train.main(argv)
 json.dump({"metrics": metrics, "wall_s": time.perf_counter() - start,
@@ -63,14 +63,10 @@ json.dump({"metrics": metrics, "wall_s": time.perf_counter() - start,
 """
 
 
-# Episodes per dataset. Too few and S4DM memorises them: at T = 1000 with 200 episodes it answered 88 % of the
-# training episodes right (teacher-forced) but 44 % of fresh ones, identifying each episode by its last
-# distractors instead of reading the cue.
-DATASET_EPISODES = {100: 400, 1000: 2000, 10_000: 500}
 
 
 def dataset_episodes(T: int, args: argparse.Namespace) -> int:
-    return DATASET_EPISODES.get(T, 1000) if not args.quick else 40
+    return DELAYED_CREDIT_EPISODES.get(T, 1000) if not args.quick else 40
 
 
 # Training steps per horizon, the same for S4DM, DT K = 20 and BC. At T = 1000 with a one-step cue S4DM's
@@ -148,17 +144,6 @@ def run_argv(env_id: str, T: int, model: str, seed: int, dataset: str, out: Path
     ]  # fmt: skip
 
 
-def ensure_dataset(env_id: str, n_episodes: int) -> str:
-    import minari
-
-    from hf_s4dm.data import collect
-
-    dataset_id = f"hf_s4dm/{env_id.split('-v')[0].lower()}/behavior-{n_episodes}ep-v0"
-    if dataset_id not in minari.list_local_datasets():
-        collect(env_id, "behavior", n_episodes=n_episodes, dataset_id=dataset_id, seed=0)
-    return dataset_id
-
-
 def _running_elsewhere(run_dir: Path) -> bool:
     """Whether another live sweep process holds `run_dir` (two sweeps may share one results file)."""
     lock = run_dir / "sweep.pid"
@@ -178,7 +163,7 @@ def run_one(argv: list[str], out: Path) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     with open(out / "train.log", "w") as log:
         proc = subprocess.run(
-            [sys.executable, "-c", _CHILD, json.dumps(argv), str(result), str(TRAIN)],
+            [sys.executable, "-c", _CHILD, json.dumps(argv), str(result)],
             stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT,
         )  # fmt: skip
     if proc.returncode != 0:
@@ -258,7 +243,7 @@ def warm_stage(T: int, seed: int, args: argparse.Namespace, results_path: Path, 
         and json.loads(state.read_text()).get("global_step") == steps
     )
     if not finished:
-        dataset = ensure_dataset(env_id, dataset_episodes(source, args))
+        dataset = behavior_dataset(env_id, dataset_episodes(source, args))
         stage_args = argparse.Namespace(**{**vars(args), "max_steps": steps})
         argv = run_argv(env_id, source, "s4dm-n256-noln", seed, dataset, run_dir, stage_args)
         print(f"warm start for T={T}: training {run_dir.name} first", flush=True)
@@ -289,7 +274,7 @@ def sweep(args: argparse.Namespace) -> None:
         tasks.append((GRAPH, 20))
     for env_id, T in tasks:
         n_episodes = dataset_episodes(T, args) if env_id != GRAPH else (1000 if not args.quick else 100)
-        dataset = ensure_dataset(env_id, n_episodes)
+        dataset = behavior_dataset(env_id, n_episodes)
         for model in args.models:
             if env_id == GRAPH and model.startswith("dtlong"):
                 continue  # 20-step episodes: dt20 already sees them whole

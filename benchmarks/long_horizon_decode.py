@@ -3,7 +3,7 @@
     python benchmarks/long_horizon_decode.py --horizon 10000 \\
         --checkpoints results/long_horizon/runs/DelayedCredit-T1000-v0-s4dm-n256-noln-s{0,1,2}
 
-Each checkpoint is warm-started to the longer horizon exactly as `examples/train.py --init_from` does
+Each checkpoint is warm-started to the longer horizon exactly as `hf-s4dm train --init_from` does
 (`hf_s4dm.training.warm_start_model`: grown timestep embedding, the checkpoint's state normalisation), with
 its S4 step sizes Δ divided by each `--scales` value (`--init_time_scale`). On the first `--episodes`
 episodes of the DelayedCredit-T{horizon}-v0 dataset, teacher-forced at return-to-go 1, it reports
@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -92,10 +91,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if any(not (math.isfinite(s) and s > 0) for s in args.scales):
         parser.error(f"--scales must be positive numbers, got {args.scales}")
 
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import long_horizon
-
     from hf_s4dm.data import DecisionTrajectoryCollator, from_minari
+    from hf_s4dm.data.long_horizon import DELAYED_CREDIT_EPISODES, behavior_dataset
     from hf_s4dm.envs.delayed_credit import HORIZONS, delayed_credit_id
     from hf_s4dm.training import load_warm_start_config, warm_start_model
 
@@ -108,9 +105,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         except (FileNotFoundError, ValueError) as e:
             parser.error(str(e).replace("--init_from", "--checkpoints"))
     env_id = delayed_credit_id(args.horizon)
-    dataset = long_horizon.ensure_dataset(
-        env_id, args.dataset_episodes or long_horizon.DATASET_EPISODES[args.horizon]
-    )
+    dataset = behavior_dataset(env_id, args.dataset_episodes or DELAYED_CREDIT_EPISODES[args.horizon])
     episodes = from_minari(dataset)
     if len(episodes) < args.episodes:
         parser.error(f"{dataset} has {len(episodes)} episodes, fewer than --episodes {args.episodes}")

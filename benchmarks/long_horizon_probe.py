@@ -21,23 +21,19 @@ cue (chance 0.25). It prints one table: the accuracy by step and the first step 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from long_horizon import DATASET_EPISODES, ensure_dataset  # noqa: E402
-
-import hf_s4dm  # noqa: E402, F401  (registers the envs)
-from hf_s4dm import S4DecisionConfig, S4DecisionModel  # noqa: E402
-from hf_s4dm.data import DecisionTrajectoryCollator, from_minari  # noqa: E402
-from hf_s4dm.envs.delayed_credit import delayed_credit_id  # noqa: E402
-from hf_s4dm.ssm.ssm_optim import ssm_parameter_groups  # noqa: E402
-from hf_s4dm.training import action_loss  # noqa: E402
+import hf_s4dm  # noqa: F401  (registers the envs)
+from hf_s4dm import S4DecisionConfig, S4DecisionModel
+from hf_s4dm.data import DecisionTrajectoryCollator, from_minari
+from hf_s4dm.data.long_horizon import DELAYED_CREDIT_EPISODES, behavior_dataset
+from hf_s4dm.envs.delayed_credit import delayed_credit_id
+from hf_s4dm.models.s4dm.ssm import ssm_parameter_groups
+from hf_s4dm.training import action_loss
 
 CELLS = ("ln-all", "ln-answer", "noln-all", "noln-answer")
 
@@ -130,7 +126,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = parse_args(argv)
     T = args.horizon
     env_id = delayed_credit_id(T)
-    dataset_id = ensure_dataset(env_id, args.episodes or DATASET_EPISODES.get(T, 1000))
+    dataset_id = behavior_dataset(env_id, args.episodes or DELAYED_CREDIT_EPISODES.get(T, 1000))
     collator = DecisionTrajectoryCollator(
         from_minari(dataset_id), context_length=None, return_scale=1.0, max_ep_len=T, seed=args.seed
     )

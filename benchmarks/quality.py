@@ -172,8 +172,7 @@ def train_argv(run: dict, dataset_id: str, out: Path) -> list[str]:
 def own_flags(extra: list[str], model: str) -> list[str]:
     """--train-args reach every run, but a flag of one model type (--d_state, --n_head, ...) only that model's
     runs: train.py refuses a flag the model does not use."""
-    sys.path.insert(0, str(TRAIN.parent))
-    from train import MODEL_ONLY_FLAGS
+    from hf_s4dm.training.arguments import MODEL_ONLY_FLAGS
 
     foreign = {f"--{name}" for owner, flags in MODEL_ONLY_FLAGS.items() if owner != model for name in flags}
     out, skip = [], False

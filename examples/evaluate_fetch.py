@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import sys
 
-from hf_s4dm.evaluation_cli import run_protocol
+from hf_s4dm.evaluation.cli import run_protocol
 
 
 def main(argv: list[str] | None = None):

@@ -7,11 +7,16 @@ Importing the package registers "s4_decision" (S4DM) and "behavior_cloning" (BC)
 
 from transformers import AutoConfig, AutoModel
 
-from .configuration_bc import BehaviorCloningConfig
-from .configuration_s4dm import S4DecisionConfig
 from .envs.make import register_long_horizon_envs
-from .modeling_bc import BehaviorCloningModel, BehaviorCloningOutput
-from .modeling_s4dm import S4DecisionCache, S4DecisionModel, S4DecisionOutput
+from .models import (
+    BehaviorCloningConfig,
+    BehaviorCloningModel,
+    BehaviorCloningOutput,
+    S4DecisionCache,
+    S4DecisionConfig,
+    S4DecisionModel,
+    S4DecisionOutput,
+)
 
 for _config, _model in ((S4DecisionConfig, S4DecisionModel), (BehaviorCloningConfig, BehaviorCloningModel)):
     AutoConfig.register(_config.model_type, _config, exist_ok=True)

@@ -16,10 +16,10 @@ import gymnasium as gym
 
 # Each module exposes `add_commands(subparsers)`; a sub-command sets `func(args) -> int`.
 _COMMAND_MODULES = (
-    "hf_s4dm.demo",
-    "hf_s4dm.data.cli",
     "hf_s4dm.envs.cli",
-    "hf_s4dm.evaluation_cli",
+    "hf_s4dm.data.cli",
+    "hf_s4dm.evaluation.cli",
+    "hf_s4dm.evaluation.demo",
 )
 
 # What a sub-command raises for a usage error: bad values (ValueError), missing or unreadable paths
@@ -53,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # `train` takes the Trainer's own flags (HfArgumentParser); `main` hands its arguments over unparsed
+    sub.add_parser(
+        "train",
+        help="train S4DM, DT or BC with the Hugging Face Trainer (hf-s4dm train --help for its flags)",
+        add_help=False,
+    )
     for name in _COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub)
     for p in _parsers(parser):  # the innermost parser's default wins: "hf-s4dm data info"
@@ -61,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:
+        return _train(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -70,6 +79,20 @@ def main(argv: list[str] | None = None) -> int:
         command = args._prog.split()[-1]
         message = message.removeprefix(f"{command}: ")  # library errors that already name it ("collect: ...")
         parser.exit(USAGE_EXIT_CODE, f"{args._prog}: {message}\n")
+
+
+def _train(argv: list[str]) -> int:
+    """`hf-s4dm train ARGS`: the training entry point (hf_s4dm/training/train.py) with its own parser; a usage
+    error is answered in one line, as for every other command."""
+    from .training.train import run
+
+    try:
+        run(argv)
+    except USAGE_ERRORS as err:
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"hf-s4dm train: {message}", file=sys.stderr)
+        return USAGE_EXIT_CODE
+    return 0
 
 
 if __name__ == "__main__":

@@ -230,8 +230,8 @@ def test_collated_batch_runs_through_decision_transformer(which, request):
 
 @pytest.mark.parametrize("which", ["hopper", "fetch"])
 def test_collated_batch_runs_through_s4dm(which, request, tmp_path):
-    # S4 part: needs hf_s4dm.modeling_s4dm (the S4 issue); skipped, not failed, where it is not there yet.
-    modeling = pytest.importorskip("hf_s4dm.modeling_s4dm")
+    # S4 part: needs hf_s4dm.models.s4dm.modeling_s4dm (the S4 issue); skipped, not failed, where it is not there yet.
+    modeling = pytest.importorskip("hf_s4dm.models.s4dm.modeling_s4dm")
     from hf_s4dm import S4DecisionConfig
 
     request.getfixturevalue(which)

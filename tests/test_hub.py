@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from concurrent.futures import Future
 from pathlib import Path
 
@@ -15,8 +14,9 @@ from huggingface_hub.hf_api import RepoUrl
 from huggingface_hub.utils import filter_repo_objects
 from huggingface_hub.utils._paths import DEFAULT_IGNORE_PATTERNS
 
+from hf_s4dm.evaluation.plots import plot_training_curves
 from hf_s4dm.hub import PUSH_IGNORE_PATTERNS, push_checkpoint, render_model_card, write_model_card
-from hf_s4dm.plots import plot_training_curves
+from hf_s4dm.training.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -31,22 +31,16 @@ def run_dir(tmp_path_factory) -> Path:
     from hf_s4dm.data import collect
 
     collect("Hopper-v5", "random", n_episodes=10, dataset_id="t/hopper/random-v0", progress=False, seed=0)
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        from train import main
-
-        out = tmp / "run"
-        main(
-            [
-                "--dataset", "t/hopper/random-v0", "--output_dir", str(out), "--overwrite_output_dir",
-                "--mode", "diag", "--init", "lin", "--hidden_size", "32", "--n_layer", "1", "--d_state", "8",
-                "--context_length", "10", "--validation_episodes", "0.2",
-                "--max_steps", "6", "--eval_steps", "3", "--save_steps", "3", "--logging_steps", "1",
-                "--eval_episodes", "2", "--per_device_train_batch_size", "4",
-            ]
-        )  # fmt: skip
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
+    out = tmp / "run"
+    main(
+        [
+            "--dataset", "t/hopper/random-v0", "--output_dir", str(out), "--overwrite_output_dir",
+            "--mode", "diag", "--init", "lin", "--hidden_size", "32", "--n_layer", "1", "--d_state", "8",
+            "--context_length", "10", "--validation_episodes", "0.2",
+            "--max_steps", "6", "--eval_steps", "3", "--save_steps", "3", "--logging_steps", "1",
+            "--eval_episodes", "2", "--per_device_train_batch_size", "4",
+        ]
+    )  # fmt: skip
     yield out
     mp.undo()
 
@@ -246,11 +240,6 @@ def test_train_push_to_hub_takes_the_trainer_path(run_dir, tmp_path, monkeypatch
     """--push_to_hub with the Trainer's own flags: the repo is made private, every save pushes (with
     --hub_strategy checkpoint, the checkpoint too, as last-checkpoint/), all to --hub_revision, and the last
     push carries the RL card and the weights without checkpoint folders."""
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        from train import main
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
     go_online(monkeypatch, tmp_path)
     out = tmp_path / "push"
     main(train_args(out, 6) + ["--push_to_hub", "true", "--hub_model_id", "someone/s4dm-hopper",
@@ -274,11 +263,6 @@ def test_train_push_to_hub_takes_the_trainer_path(run_dir, tmp_path, monkeypatch
 
 
 def test_a_push_that_cannot_work_stops_before_training(run_dir, tmp_path, monkeypatch, hub):
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        from train import main
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
     out = tmp_path / "nopush"
     push = ["--push_to_hub", "true", "--hub_model_id", "someone/s4dm-hopper"]
 

@@ -260,15 +260,9 @@ def test_long_horizon_sweep_records_what_its_runs_measured(tmp_path, monkeypatch
 def test_plateau_probe_trains_each_cell_and_tabulates(tmp_path, monkeypatch, capsys):
     """benchmarks/long_horizon_probe.py on a real 40-episode T = 100 dataset: both loss kinds and both
     normalisations train, accuracies are fractions of the 64 fresh episodes, and the table has a row per cell."""
-    import sys
-    from pathlib import Path
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    try:
-        import long_horizon_probe
-    finally:
-        sys.path.pop(0)
+    from benchmarks import long_horizon_probe
     argv = ["--horizon", "100", "--steps", "20", "--eval-every", "10", "--episodes", "40", "--seed", "0"]
     results = long_horizon_probe.main(argv + ["--cells", "ln-all", "noln-answer"])
     assert [r["cell"] for r in results] == ["ln-all", "noln-answer"]
@@ -282,19 +276,13 @@ def test_plateau_probe_trains_each_cell_and_tabulates(tmp_path, monkeypatch, cap
 
 
 def test_long_horizon_s4dm_variants_reach_the_model_config(tmp_path):
-    """The sweep's S4DM arguments, parsed by examples/train.py: the default keeps the layer norms and 64 states,
+    """The sweep's S4DM arguments, parsed by hf-s4dm train: the default keeps the layer norms and 64 states,
     s4dm-n256-noln turns both layer norms off and uses 256 states; both build a model with those settings."""
     import argparse
-    import sys
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
-    sys.path[:0] = [str(root / "benchmarks"), str(root / "examples")]
-    try:
-        import long_horizon
-        import train
-    finally:
-        del sys.path[:2]
+    from benchmarks import long_horizon
+    from hf_s4dm.training import arguments as train
+
     args = argparse.Namespace(quick=True, max_steps=None, eval_episodes=5, dt_long_max=1000, target=lambda e: 1.0)
     built = {}
     for model in ("s4dm", "s4dm-n256-noln"):
@@ -351,11 +339,7 @@ def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_pat
     assert len((out / "results.jsonl").read_text().splitlines()) == 3 and "warm start for T=" not in again.stdout
 
     # the read-out diagnostic on the T = 100 checkpoint at T = 1000: one row per Δ scale, on 4 held-out episodes
-    sys.path.insert(0, str(root / "benchmarks"))
-    try:
-        import long_horizon_decode
-    finally:
-        sys.path.pop(0)
+    from benchmarks import long_horizon_decode
     argv = ["--checkpoints", str(first), "--horizon", "1000", "--episodes", "16", "--dataset-episodes", "40",
             "--scales", "1", "10", "--out", str(tmp_path / "decode.md")]  # fmt: skip
     results = long_horizon_decode.main(argv)

@@ -28,9 +28,14 @@ from safetensors.torch import load_file
 import hf_s4dm
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
 from hf_s4dm.data import collect, from_minari, load_episodes, make_policy
-from hf_s4dm.evaluation import EvaluationFaulted, FaultTolerantEnv, evaluate
-from hf_s4dm.evaluation_cli import evaluate_checkpoints, load_checkpoint
-from hf_s4dm.run_folder import LOCK_FILE
+from hf_s4dm.evaluation import (
+    EvaluationFaulted,
+    FaultTolerantEnv,
+    evaluate,
+    evaluate_checkpoints,
+    load_checkpoint,
+)
+from hf_s4dm.training.run_folder import LOCK_FILE
 
 # ------------------------------------------------------------------ the model: clear errors, float64 step
 
@@ -359,11 +364,8 @@ TRAIN = ROOT / "examples" / "train.py"
 
 
 def _train_main():
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        from train import main
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
+    from hf_s4dm.training.train import main
+
     return main
 
 

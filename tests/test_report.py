@@ -17,8 +17,10 @@ import numpy as np
 import pytest
 
 from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel
-from hf_s4dm.evaluation_cli import add_commands, evaluate_checkpoints, find_checkpoints, resolve_targets
-from hf_s4dm.report import write_report
+from hf_s4dm.evaluation import evaluate_checkpoints, find_checkpoints, resolve_targets
+from hf_s4dm.evaluation.cli import add_commands
+from hf_s4dm.evaluation.report import write_report
+from hf_s4dm.training.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -35,28 +37,22 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     from hf_s4dm.data import collect
 
     collect("Hopper-v5", "random", n_episodes=10, dataset_id="t/hopper/random-v0", progress=False, seed=0)
-    sys.path.insert(0, str(ROOT / "examples"))
     out = {}
-    try:
-        from train import main
-
-        for name, model_args in (
-            ("s4dm-seed0", ["--model_type", "s4dm", "--seed", "0", "--mode", "diag", "--init", "lin", "--d_state", "8"]),
-            ("s4dm-seed1", ["--model_type", "s4dm", "--seed", "1", "--mode", "diag", "--init", "lin", "--d_state", "8"]),
-            ("dt-seed0", ["--model_type", "dt", "--seed", "0"]),
-        ):  # fmt: skip
-            out[name] = tmp / name
-            main(
-                [
-                    *model_args, "--dataset", "t/hopper/random-v0", "--output_dir", str(out[name]),
-                    "--overwrite_output_dir", "--hidden_size", "32", "--n_layer", "1", "--context_length", "10",
-                    "--validation_episodes", "0.2", "--max_steps", "10", "--eval_steps", "5", "--save_steps", "5",
-                    "--logging_steps", "2", "--eval_episodes", "2", "--eval_max_episode_steps", "30",
-                    "--per_device_train_batch_size", "4",
-                ]
-            )  # fmt: skip
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
+    for name, model_args in (
+        ("s4dm-seed0", ["--model_type", "s4dm", "--seed", "0", "--mode", "diag", "--init", "lin", "--d_state", "8"]),
+        ("s4dm-seed1", ["--model_type", "s4dm", "--seed", "1", "--mode", "diag", "--init", "lin", "--d_state", "8"]),
+        ("dt-seed0", ["--model_type", "dt", "--seed", "0"]),
+    ):  # fmt: skip
+        out[name] = tmp / name
+        main(
+            [
+                *model_args, "--dataset", "t/hopper/random-v0", "--output_dir", str(out[name]),
+                "--overwrite_output_dir", "--hidden_size", "32", "--n_layer", "1", "--context_length", "10",
+                "--validation_episodes", "0.2", "--max_steps", "10", "--eval_steps", "5", "--save_steps", "5",
+                "--logging_steps", "2", "--eval_episodes", "2", "--eval_max_episode_steps", "30",
+                "--per_device_train_batch_size", "4",
+            ]
+        )  # fmt: skip
     yield out
     mp.undo()
 
@@ -243,8 +239,8 @@ def test_importing_and_plotting_leave_the_matplotlib_backend_alone(tmp_path):
     log.write_text("\n".join(json.dumps({"step": s, "loss": 1.0 / s}) for s in (1, 2, 3)) + "\n")
     code = (
         "import sys, matplotlib; matplotlib.use('svg')\n"
-        "import hf_s4dm.report, hf_s4dm.plots, hf_s4dm.hub\n"
-        "hf_s4dm.plots.plot_training_curves(sys.argv[1], sys.argv[2])\n"
+        "import hf_s4dm.evaluation.report, hf_s4dm.evaluation.plots, hf_s4dm.hub\n"
+        "hf_s4dm.evaluation.plots.plot_training_curves(sys.argv[1], sys.argv[2])\n"
         "print(matplotlib.get_backend())"
     )
     out = subprocess.run(

@@ -6,9 +6,9 @@ import pytest
 import torch
 from torch import nn
 
-from hf_s4dm.ssm import S4Block, S4DKernel, S4DPLRKernel, S4Layer, ssm_parameter_groups
-from hf_s4dm.ssm.ssm_cauchy import cauchy_conj
-from hf_s4dm.ssm.ssm_init import hippo_legs, nplr_legs
+from hf_s4dm.models.s4dm.ssm import S4Block, S4DKernel, S4DPLRKernel, S4Layer, ssm_parameter_groups
+from hf_s4dm.models.s4dm.ssm.ssm_cauchy import cauchy_conj
+from hf_s4dm.models.s4dm.ssm.ssm_init import hippo_legs, nplr_legs
 
 MODES = [("dplr", "legs"), ("diag", "legs"), ("diag", "lin"), ("diag", "inv")]
 SSM_NAMES = {"log_dt", "log_A_real", "A_imag", "B", "P"}

@@ -16,9 +16,9 @@ import pytest
 import torch
 from torch._dynamo.utils import counters
 
-import hf_s4dm.modeling_s4dm as modeling
+import hf_s4dm.models.s4dm.modeling_s4dm as modeling
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
-from hf_s4dm.ssm.ssm_compile import ENV_VAR, CompiledFunction, _why_eager
+from hf_s4dm.models.s4dm.ssm.ssm_compile import ENV_VAR, CompiledFunction, _why_eager
 
 MODES = [("dplr", "legs"), ("diag", "lin")]
 # Hopper-v5's sizes; one timestep table for every test (its shape is part of the graph's signature)

@@ -18,10 +18,10 @@ from transformers import AutoModel, DecisionTransformerModel
 import hf_s4dm
 from hf_s4dm.data import DecisionTrajectoryCollator, collect, from_minari
 from hf_s4dm.evaluation import evaluate
+from hf_s4dm.training.arguments import build_model, parse_args
+from hf_s4dm.training.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "examples"))
-from train import main  # noqa: E402
 
 DATASET = "test/hopper/linear-v0"
 
@@ -371,8 +371,6 @@ def test_in_training_rollouts_act_with_the_current_weights(minari_dir, tmp_path)
 
 def test_seed_preset_is_the_seed_model_and_given_flags_override_it():
     """`--seed_preset` alone gives seed 000's model (N = 256, 16 layers, dplr); a flag given beside it wins."""
-    from train import build_model, parse_args
-
     def config(*argv):
         model_args = parse_args(["--model_type", "s4dm", *argv])[0]
         return build_model(model_args, state_dim=11, act_dim=3, max_ep_len=1000, max_length=20).config

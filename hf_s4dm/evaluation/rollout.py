@@ -27,8 +27,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .envs.make import make_env
-from .envs.specs import get_spec, normalized_score, seed_normalized_score
+from ..envs.make import make_env
+from ..envs.specs import get_spec, normalized_score, seed_normalized_score
 
 logger = logging.getLogger(__name__)
 

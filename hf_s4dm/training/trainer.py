@@ -10,18 +10,14 @@
   of the episodes and the records are gathered;
 - `output_dir/rollouts.jsonl` (every evaluation's per-episode records) and, with `JsonLogCallback`,
   `output_dir/log.jsonl`: started afresh by a new run; a resumed run keeps the rows up to its checkpoint;
-- `create_model_card()` rendering the project's RL card (hf_s4dm/hub.py), so the Trainer's own hub path
+- `create_model_card()` rendering the project's RL card (hf_s4dm/hub/card.py), so the Trainer's own hub path
   (`--push_to_hub`, `--hub_strategy`, `trainer.push_to_hub()`) uploads it.
-
-`warm_start_model` builds a model from a saved checkpoint's config and weights, grown to a longer horizon
-where needed (a length curriculum: train at T, go on at 10 T), for `examples/train.py --init_from`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
-import json
 import logging
 import math
 import os
@@ -31,19 +27,18 @@ from typing import Any
 
 import torch
 from tqdm.auto import tqdm
-from transformers import AutoConfig, AutoModel, PretrainedConfig, Trainer, TrainerCallback
+from transformers import Trainer, TrainerCallback
 from transformers.trainer_utils import IntervalStrategy
 
-from .envs.specs import get_spec
-from .evaluation import EpisodeRecord, EvaluationResult
-from .evaluation import evaluate as rollout
-from .ssm import ssm_parameter_groups
+from ..envs.specs import get_spec
+from ..evaluation.records import LOG_FILE, ROLLOUTS_FILE, append_log, append_rollouts, restart_records
+from ..evaluation.rollout import EpisodeRecord, EvaluationResult, first_non_finite
+from ..evaluation.rollout import evaluate as rollout
+from ..hub.card import model_tags, write_model_card
+from ..models.s4dm.ssm import ssm_parameter_groups
+from .run_folder import STAGING_PREFIX, last_complete_checkpoint
 
 logger = logging.getLogger(__name__)
-
-ROLLOUTS_FILE = "rollouts.jsonl"
-LOG_FILE = "log.jsonl"
-
 
 def action_loss(
     action_preds: torch.Tensor, labels: torch.Tensor, attention_mask: torch.Tensor
@@ -54,33 +49,6 @@ def action_loss(
     if n == 0:
         raise ValueError("action_loss: the batch has no real step (attention_mask is all zero)")
     return (((action_preds - labels) ** 2) * mask).sum() / n
-
-
-def restart_records(path: str | Path, resumed_step: int) -> None:
-    """Bring a run's JSON-lines record file (log.jsonl, rollouts.jsonl: one object with a "step" per line) to
-    the start of training: removed for a new run (`resumed_step` 0), so a rerun in the same output_dir reports
-    only itself; for a run resumed from the checkpoint at `resumed_step`, cut to the rows up to that step (the
-    Trainer logs and evaluates a step before it saves it; later rows belong to steps the resumed run repeats).
-    The callbacks leave the files alone during a hyperparameter search: its trials share them, each row
-    tagged with its trial, and a resumed search keeps the finished trials' rows.
-    """
-    path = Path(path)
-    if not path.is_file():
-        return
-    if resumed_step <= 0:
-        path.unlink()
-        return
-    kept = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            step = json.loads(line).get("step")
-        except (json.JSONDecodeError, AttributeError):
-            continue  # a line cut short by a crash: no step to keep it for
-        if isinstance(step, int) and step <= resumed_step:
-            kept.append(line + "\n")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(kept), encoding="utf-8")
-    os.replace(tmp, path)
 
 
 class _RolloutRecordsCallback(TrainerCallback):
@@ -135,8 +103,6 @@ class DecisionTrainer(Trainer):
         self.add_callback(_RolloutRecordsCallback())
         if self.model is not None and hasattr(self.model, "add_model_tags"):
             # the hub layer's tags, for model.push_to_hub() and trainer.push_to_hub()
-            from .hub import model_tags
-
             self.model.add_model_tags(model_tags(self.model.config))
         self.add_callback(FiniteParametersCallback())
         self._checkpoint_root: str | None = None
@@ -172,8 +138,6 @@ class DecisionTrainer(Trainer):
         (run_folder.last_complete_checkpoint resumes from the one before). Old checkpoints are rotated out only
         after the new one is in place."""
         from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR, rotate_checkpoints
-
-        from .run_folder import STAGING_PREFIX
 
         run_dir = super()._get_output_dir(trial)
         name = f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}"
@@ -319,14 +283,11 @@ class DecisionTrainer(Trainer):
         """Every evaluation's per-episode records, one JSON line per target, for the report command."""
         if not self.is_world_process_zero():
             return
-        os.makedirs(self.args.output_dir, exist_ok=True)
-        with open(os.path.join(self.args.output_dir, ROLLOUTS_FILE), "a", encoding="utf-8") as f:
-            trial = getattr(getattr(self, "_trial", None), "number", None)  # a hyperparameter-search trial
-            for rec in records:
-                head = {"step": self.state.global_step, "epoch": self.state.epoch}
-                if trial is not None:
-                    head["trial"] = trial
-                f.write(json.dumps({**head, **rec}) + "\n")
+        head = {"step": self.state.global_step, "epoch": self.state.epoch}
+        trial = getattr(getattr(self, "_trial", None), "number", None)  # a hyperparameter-search trial
+        if trial is not None:
+            head["trial"] = trial
+        append_rollouts(self.args.output_dir, head, records)
 
     def create_model_card(
         self,
@@ -350,8 +311,6 @@ class DecisionTrainer(Trainer):
         """
         if not self.is_world_process_zero():
             return
-        from .hub import write_model_card  # the hub layer renders the card; training only hands it the run
-
         if isinstance(dataset, (list, tuple)):
             dataset = dataset[0] if dataset else None
         write_model_card(
@@ -372,8 +331,6 @@ class TrainingDiverged(RuntimeError):
     """A loss, gradient norm or parameter went NaN or inf: training stopped at that step, nothing of it saved."""
 
     def __init__(self, args, step: int, what: str) -> None:
-        from .run_folder import last_complete_checkpoint
-
         last = last_complete_checkpoint(args.output_dir) if args.output_dir else None
         super().__init__(
             f"training diverged at step {step}: {what}. Training stopped before anything of step {step} was saved; "
@@ -395,8 +352,6 @@ class FiniteParametersCallback(TrainerCallback):
         acts = control.should_log or control.should_evaluate or control.should_save or control.should_training_stop
         if model is None or not (acts or last):
             return
-        from .evaluation import first_non_finite
-
         bad = first_non_finite(model)
         if bad is not None:
             name, count, numel = bad
@@ -406,7 +361,7 @@ class FiniteParametersCallback(TrainerCallback):
 
 class JsonLogCallback(TrainerCallback):
     """Appends every log (losses, learning rate, eval metrics) as one JSON line to `output_dir/log.jsonl`;
-    a new run starts the file afresh, a resumed run keeps the rows up to its checkpoint (`restart_records`)."""
+    a new run starts the file afresh, a resumed run keeps the rows up to its checkpoint (`records.restart_records`)."""
 
     def on_train_begin(self, args, state, control, **kwargs):
         if state.is_world_process_zero and not state.is_hyper_param_search:
@@ -415,137 +370,4 @@ class JsonLogCallback(TrainerCallback):
     def on_log(self, args, state, control, logs=None, **kwargs):
         if not state.is_world_process_zero or not logs:
             return
-        os.makedirs(args.output_dir, exist_ok=True)
-        with open(os.path.join(args.output_dir, LOG_FILE), "a", encoding="utf-8") as f:
-            f.write(json.dumps({"step": state.global_step, "epoch": state.epoch, **logs}) + "\n")
-
-
-# `examples/train.py --model_type` against the `model_type` a checkpoint's config.json records.
-CONFIG_MODEL_TYPES = {"s4dm": "s4_decision", "dt": "decision_transformer", "bc": "behavior_cloning"}
-
-
-def load_warm_start_config(path: str | Path, model_type: str) -> PretrainedConfig:
-    """The config of the checkpoint in `path` (a folder written by `save_pretrained`), checked to be a
-    `model_type` ("s4dm" | "dt" | "bc") model with weights in model.safetensors.
-
-    Raises FileNotFoundError naming what is missing and ValueError on a corrupt config or another model type,
-    before any data is read.
-    """
-    import hf_s4dm  # noqa: F401  (registers S4DM and BC with the Auto classes)
-
-    path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"--init_from {path}: no such folder; pass the output_dir of a finished run")
-    for name in ("config.json", "model.safetensors"):
-        if not (path / name).is_file():
-            raise FileNotFoundError(
-                f"--init_from {path}: no {name}; pass a folder written by save_pretrained (a finished run's "
-                "output_dir or one of its checkpoint-* folders)"
-            )
-    try:
-        config = AutoConfig.from_pretrained(path)
-    except (OSError, ValueError, KeyError) as exc:
-        raise ValueError(f"--init_from {path}: config.json could not be read ({exc})") from exc
-    want = CONFIG_MODEL_TYPES[model_type]
-    if config.model_type != want:
-        have = {v: k for k, v in CONFIG_MODEL_TYPES.items()}.get(config.model_type, config.model_type)
-        raise ValueError(
-            f"--init_from {path}: the checkpoint is a {have} model but --model_type is {model_type}; "
-            f"pass --model_type {have}"
-        )
-    return config
-
-
-def warm_start_model(
-    path: str | Path,
-    model_type: str,
-    *,
-    max_ep_len: int,
-    max_length: int,
-    dropout: float | None = None,
-    architecture: dict[str, Any] | None = None,
-    time_scale: float = 1.0,
-):
-    """A `model_type` model with the architecture and weights of the checkpoint in `path`, sized for data with
-    episodes up to `max_ep_len` steps and contexts up to `max_length` steps.
-
-    The architecture (widths, depths, state size, layout) is the checkpoint's; `architecture` holds the values
-    the command line asked for explicitly, and any that differ from the checkpoint's raise ValueError. `dropout`
-    (when given) replaces the checkpoint's. Where the new data needs a longer timestep or position embedding,
-    the embedding grows: the checkpoint's rows are copied and each new row is their mean (as transformers'
-    `resize_token_embeddings` initialises new tokens), so a model trained at horizon T starts at 10 T from what
-    it learned. Every other weight must match in name and shape, or ValueError names those that do not.
-
-    `time_scale` (S4DM only) divides every S4 layer's step size Δ by that factor: each kernel then spans
-    `time_scale` times as many steps, as S4 adapts to a signal sampled that much more finely. Going from T to
-    10 T, `time_scale=10` keeps a memory that reached across T steps reaching across 10 T (on
-    DelayedCredit, the T = 1000 model's cue is decodable from its T = 10000 answer-step states only so).
-    """
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    path = Path(path)
-    if not (isinstance(time_scale, (int, float)) and math.isfinite(time_scale) and time_scale > 0):
-        raise ValueError(f"--init_time_scale must be a positive number, got {time_scale!r}")
-    if time_scale != 1.0 and model_type != "s4dm":
-        raise ValueError("--init_time_scale rescales S4 step sizes; it is for --model_type s4dm only")
-    config = load_warm_start_config(path, model_type)
-    for name, value in (architecture or {}).items():
-        have = getattr(config, name, None)
-        if have is not None and have != value:
-            raise ValueError(
-                f"--{name} {value} but the checkpoint in {path} has {name}={have}; --init_from takes the "
-                f"architecture from the checkpoint: drop --{name} or pass --{name} {have}"
-            )
-    if getattr(config, "max_ep_len", None) is not None:
-        config.max_ep_len = max(config.max_ep_len, max_ep_len)
-    if model_type == "s4dm":
-        config.max_length = max(config.max_length, max_length)
-    elif model_type == "dt":
-        config.n_positions = max(config.n_positions, 3 * max_length)
-    if time_scale != 1.0:  # the record of Δ's initial range follows the rescaled Δ
-        config.dt_min, config.dt_max = config.dt_min / time_scale, config.dt_max / time_scale
-    if dropout is not None:
-        names = ("resid_pdrop", "embd_pdrop", "attn_pdrop") if model_type == "dt" else ("dropout",)
-        for name in names:
-            setattr(config, name, dropout)
-    try:
-        weights = load_file(path / "model.safetensors")
-    except (SafetensorError, OSError) as exc:
-        raise ValueError(f"--init_from {path}: model.safetensors could not be read ({exc})") from exc
-    model = AutoModel.from_config(config)
-    own = model.state_dict()
-    embeddings = {f"{n}.weight" for n, m in model.named_modules() if isinstance(m, torch.nn.Embedding)}
-    missing = sorted(set(own) - set(weights))
-    unexpected = sorted(set(weights) - set(own))
-    if missing or unexpected:
-        raise ValueError(
-            f"--init_from {path}: the checkpoint's weights do not fit a {type(model).__name__} built from its "
-            f"config (missing: {missing[:5]}, unexpected: {unexpected[:5]}); the checkpoint is corrupt or "
-            "from another version"
-        )
-    bad = []
-    for name, w in weights.items():
-        target = own[name]
-        if w.shape == target.shape:
-            continue
-        grows = (
-            name in embeddings and w.dim() == 2 and w.shape[1] == target.shape[1] and w.shape[0] < target.shape[0]
-        )
-        if not grows:
-            bad.append(f"{name} {tuple(w.shape)} vs {tuple(target.shape)}")
-            continue
-        grown = w.mean(dim=0, keepdim=True).expand(target.shape[0], -1).clone()
-        grown[: w.shape[0]] = w
-        weights[name] = grown
-    if bad:
-        raise ValueError(f"--init_from {path}: weights whose shape does not fit: {', '.join(bad)}")
-    for name, w in weights.items():
-        if not torch.isfinite(w).all():
-            raise ValueError(f"--init_from {path}: weight {name} holds NaN or inf; the checkpoint is corrupt")
-    if time_scale != 1.0:
-        for name in weights:
-            if name.endswith(".log_dt"):
-                weights[name] = weights[name] - math.log(time_scale)
-    model.load_state_dict(weights, strict=True)
-    return model
+        append_log(args.output_dir, {"step": state.global_step, "epoch": state.epoch}, logs)

@@ -15,8 +15,8 @@ def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mo
     """One episode; returns steps, episode return, mean milliseconds per `step` call after the first, and the
     first call's seconds (it sets the step up and compiles it). Raises ValueError for an env id that is not a
     MuJoCo locomotion env or a `max_steps` below 1."""
-    from . import S4DecisionConfig, S4DecisionModel
-    from .envs.specs import get_spec
+    from ..envs.specs import get_spec
+    from ..models import S4DecisionConfig, S4DecisionModel
 
     spec = get_spec(env_id)  # unknown id -> ValueError listing the known ones
     if spec.family != "mujoco":

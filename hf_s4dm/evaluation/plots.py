@@ -9,7 +9,6 @@ matplotlib backend (a notebook's, say) as it was.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections.abc import Sequence
@@ -18,35 +17,10 @@ from pathlib import Path
 import matplotlib
 from matplotlib.figure import Figure
 
+from .records import read_log
+
 # eval_return_mean is the first target's metric; further targets carry a suffix (training.DecisionTrainer)
 _RETURN_KEY = re.compile(r"^eval_return_mean(_target(\d+))?$")
-
-
-def read_log(log_jsonl: str | Path) -> list[dict]:
-    """The log records of `log_jsonl`, in file order.
-
-    Raises FileNotFoundError when the file is missing and ValueError naming the line when a line is not a JSON
-    object with an integer `step`.
-    """
-    path = Path(log_jsonl)
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"{path}: no such log file; training with hf_s4dm.training.JsonLogCallback writes log.jsonl"
-        )
-    records = []
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(
-                f"{path}, line {lineno}: not valid JSON ({exc.msg}); the log is corrupt"
-            ) from exc
-        if not isinstance(rec, dict) or not isinstance(rec.get("step"), int):
-            raise ValueError(f"{path}, line {lineno}: expected a JSON object with an integer 'step'")
-        records.append(rec)
-    return records
 
 
 def _series(records: list[dict], key: str) -> tuple[list[int], list[float]]:

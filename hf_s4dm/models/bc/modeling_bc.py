@@ -12,8 +12,8 @@ from transformers import PreTrainedModel
 from transformers import initialization as init
 from transformers.utils import ModelOutput
 
+from ..remote_code import RemoteCodeMixin
 from .configuration_bc import BehaviorCloningConfig
-from .remote_code import RemoteCodeMixin
 
 _ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU}
 

@@ -1,19 +1,21 @@
 """Make a checkpoint loadable with `trust_remote_code=True` where `hf_s4dm` is not installed.
 
 transformers' own `custom_object_save` copies a model file and its relative imports as flat `name.py` files;
-it cannot follow an import of a sub-package such as `from .ssm import S4Block`. This module does the same copy,
-resolving a sub-package to its `__init__.py` saved as `ssm.py`, so the flat folder imports exactly as the
-package does. Only the standard library is used here: this file is itself copied into checkpoints.
+it cannot follow an import of a sub-package such as `from .ssm import S4Block`, nor one from a parent package
+such as `from ..remote_code import RemoteCodeMixin`. This module does the same copy, resolving a sub-package to
+its `__init__.py` saved as `ssm.py` and a parent's module to a flat sibling (the copied line then reads
+`from .remote_code import ...`), so the flat folder imports exactly as the package does. Only the standard
+library is used here: this file is itself copied into checkpoints.
 """
 
 from __future__ import annotations
 
 import re
-import shutil
 import sys
 from pathlib import Path
 
-_RELATIVE_IMPORT = re.compile(r"^\s*from\s+\.(\w+)\s+import", flags=re.MULTILINE)
+# `from .name import` / `from ..name import`: group 1 the leading dots, group 2 the module name
+_RELATIVE_IMPORT = re.compile(r"^\s*from\s+(\.+)(\w+)\s+import", flags=re.MULTILINE)
 
 
 def _module_files(entry: Path) -> dict[str, Path]:
@@ -25,8 +27,9 @@ def _module_files(entry: Path) -> dict[str, Path]:
         if flat_name in found:
             continue
         found[flat_name] = path
-        for name in _RELATIVE_IMPORT.findall(path.read_text(encoding="utf-8")):
-            sibling, package = path.parent / f"{name}.py", path.parent / name / "__init__.py"
+        for dots, name in _RELATIVE_IMPORT.findall(path.read_text(encoding="utf-8")):
+            folder = path.parents[len(dots) - 1]  # "." = the file's own package, ".." its parent, ...
+            sibling, package = folder / f"{name}.py", folder / name / "__init__.py"
             if sibling.exists():
                 todo.append((f"{name}.py", sibling))
             elif package.exists():
@@ -36,6 +39,12 @@ def _module_files(entry: Path) -> dict[str, Path]:
                     f"{path}: relative import .{name} resolves to neither {sibling} nor {package}"
                 )
     return found
+
+
+def _one_dot(match: re.Match) -> str:
+    """`from ..name import` -> `from .name import`: in the flat folder every module is a sibling."""
+    line = match.group(0)
+    return line.replace(match.group(1) + match.group(2), "." + match.group(2), 1)
 
 
 def auto_map(model_cls: type, config_cls: type) -> dict[str, str]:
@@ -56,7 +65,8 @@ def save_remote_code(model_cls: type, config_cls: type, save_directory: str | Pa
     for flat_name, src in sorted(files.items()):
         dest = out / flat_name
         if src.resolve() != dest.resolve():
-            shutil.copyfile(src, dest)
+            flat = _RELATIVE_IMPORT.sub(_one_dot, src.read_text(encoding="utf-8"))
+            dest.write_text(flat, encoding="utf-8")
         written.append(dest)
     return written
 

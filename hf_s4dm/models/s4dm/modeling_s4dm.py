@@ -18,8 +18,8 @@ from transformers import PreTrainedModel
 from transformers import initialization as init
 from transformers.utils import ModelOutput
 
+from ..remote_code import RemoteCodeMixin
 from .configuration_s4dm import S4DecisionConfig
-from .remote_code import RemoteCodeMixin
 from .ssm import RealRun, S4Block, compiled, run, zero_state
 
 

@@ -16,20 +16,18 @@ best iteration (highest success at the longest horizon evaluated) and the last o
 
 from __future__ import annotations
 
-import json
 import math
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure  # not pyplot: importing this module leaves the user's backend alone
 
-from .envs.specs import get_spec, normalized_score, seed_normalized_score
-from .evaluation_cli import EVALUATE_FORMAT
+from ..envs.specs import get_spec, normalized_score, seed_normalized_score
 from .plots import plot_training_curves
+from .records import EVALUATE_FORMAT, LOG_FILE, ROLLOUTS_FILE, read_json, read_rollouts
 
 MODEL_NAMES = {"s4dm": "S4DM", "dt": "DT", "bc": "BC"}
 _CONFIG_KINDS = {"s4_decision": "s4dm", "decision_transformer": "dt", "behavior_cloning": "bc"}
@@ -130,15 +128,6 @@ def _from_record(rec: dict, where: str, run: str, labels: dict[float, str]) -> E
     )
 
 
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(
-            f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}); the file is corrupt"
-        ) from exc
-
-
 def _target_labels(config: dict) -> dict[float, str]:
     """target return -> "high" / "low" from a run's config.json (index 0 = high, 1 = low, as train.py sets)."""
     targets = config.get("target_returns") or []
@@ -155,36 +144,22 @@ def read_run(run_dir: str | Path) -> list[Evaluation]:
     line of a corrupt record.
     """
     run = Path(run_dir)
-    rollouts = run / "rollouts.jsonl"
-    if not rollouts.is_file():
-        raise FileNotFoundError(
-            f"{run}: no rollouts.jsonl; train with --eval_episodes > 0, or evaluate its checkpoints with "
-            "`hf-s4dm evaluate` and pass that JSON file to the report"
-        )
-    config = _read_json(run / "config.json") if (run / "config.json").is_file() else {}
+    records = read_rollouts(run)
+    config = read_json(run / "config.json") if (run / "config.json").is_file() else {}
     labels = _target_labels(config)
     by_key: dict[tuple, Evaluation] = {}
-    for lineno, line in enumerate(rollouts.read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
-            continue
-        where = f"{rollouts}, line {lineno}"
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{where}: not valid JSON ({exc.msg}); the file is corrupt") from exc
-        if not isinstance(rec, dict):
-            raise ValueError(f"{where}: expected a JSON object")
-        ev = _from_record(rec, where, str(run), labels)
+    for lineno, rec in records:
+        ev = _from_record(rec, f"{run / ROLLOUTS_FILE}, line {lineno}", str(run), labels)
         by_key[(ev.step, ev.target)] = ev
     if not by_key:
-        raise ValueError(f"{rollouts}: holds no evaluation")
+        raise ValueError(f"{run / ROLLOUTS_FILE}: holds no evaluation")
     return list(by_key.values())
 
 
 def read_evaluate_json(path: str | Path) -> list[Evaluation]:
     """The evaluations in a JSON file written by `hf-s4dm evaluate` (one per checkpoint and target)."""
     path = Path(path)
-    doc = _read_json(path)
+    doc = read_json(path)
     if not isinstance(doc, dict) or doc.get("format") != EVALUATE_FORMAT or "results" not in doc:
         raise ValueError(
             f"{path}: not a file written by `hf-s4dm evaluate` (expected format {EVALUATE_FORMAT})"
@@ -367,7 +342,7 @@ def plot_returns(groups: Sequence[Group], out_png: str | Path, title: str | None
 
 
 def _run_config(run: Path) -> dict:
-    return _read_json(run / "config.json") if (run / "config.json").is_file() else {}
+    return read_json(run / "config.json") if (run / "config.json").is_file() else {}
 
 
 def write_report(paths: Sequence[str | Path], out_dir: str | Path) -> Path:
@@ -396,7 +371,7 @@ def write_report(paths: Sequence[str | Path], out_dir: str | Path) -> Path:
         lines += [f"![{env_id} returns]({png.name})", ""]
         logs, labels = [], []
         for run in sorted({r for g in env_groups for r in g.runs}):
-            log = Path(run) / "log.jsonl"
+            log = Path(run) / LOG_FILE
             if log.is_file():
                 kind = _CONFIG_KINDS.get(_run_config(Path(run)).get("model_type"), "?")
                 logs.append(log)

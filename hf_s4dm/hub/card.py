@@ -1,47 +1,36 @@
-"""Model cards for trained checkpoints, and pushing a checkpoint folder to the Hugging Face Hub.
+"""Model cards for trained checkpoints.
 
-A checkpoint folder is what `examples/train.py` leaves in its output_dir: `config.json` (with env_id, the state
+A checkpoint folder is what `hf-s4dm train` leaves in its output_dir: `config.json` (with env_id, the state
 normalisation, return_scale and target_returns), `model.safetensors`, the model's source files (S4DM, BC),
-`log.jsonl`, `rollouts.jsonl`, `final_results.json`, `trainer_state.json` and `training_args.bin`. Only
+`log.jsonl`, `rollouts.jsonl`, `final_results.json`, `trainer_state.json` and `training_args.json`. Only
 `config.json` is required; the card says what is missing instead of failing.
 
-The card is `model_cards/offline_rl_model_card.md` rendered with `huggingface_hub.ModelCard.from_template`; its
+The card is `model_cards/offline_rl_model_card.md` (shipped inside the wheel as `hf_s4dm/model_cards/`) rendered with `huggingface_hub.ModelCard.from_template`; its
 YAML header holds the metadata the hub's RL pages read, as huggingface_sb3, sample-factory and cleanrl write
 it: `library_name: transformers`, the tags (`reinforcement-learning`, `deep-reinforcement-learning`, the env
 id, ...), and a `model-index` with one result per environment: task `reinforcement-learning`, dataset = the
 environment id, metric `mean_reward` = "mean +/- std" (the format the RL leaderboards parse) at the primary
 (high) target return. The low target, the normalised scores and the success rates are in the card's body.
 
-Pushing: `DecisionTrainer.create_model_card` renders this card, so the Trainer's own hub path
-(`--push_to_hub`, `--hub_strategy`, `trainer.push_to_hub()`) uploads it. `push_checkpoint` is for what the
-Trainer cannot do: push a run folder that is already on disk (a finished run, or one re-evaluated later)
-without a Trainer, and without the Trainer's `training_args.bin` pickle. `check_push_access` checks, before
-training, that a push can work.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import pickle
-import zipfile
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from huggingface_hub import EvalResult, HfApi, ModelCard, ModelCardData
+from huggingface_hub import EvalResult, ModelCard, ModelCardData
 from huggingface_hub.errors import HFValidationError
 from huggingface_hub.utils import validate_repo_id
 
-from .envs.specs import get_spec
-from .plots import plot_training_curves, read_log
+from ..envs.specs import get_spec
+from ..evaluation.plots import plot_training_curves
+from ..evaluation.records import LOG_FILE, ROLLOUTS_FILE, read_json, read_log, read_rollouts
 
-TEMPLATE_PATH = Path(__file__).resolve().parent.parent / "model_cards" / "offline_rl_model_card.md"
+TEMPLATE_NAME = "offline_rl_model_card.md"
 CURVES_PNG = "training_curves.png"
-
-# Not uploaded by push_checkpoint: intermediate Trainer checkpoints (optimizer state, several copies of the
-# weights; the final model is at the top level) and training_args.bin (a pickle, which loading would run as
-# code and which needs examples/train.py's argument class; its hyper-parameters are in the card).
-PUSH_IGNORE_PATTERNS = ["checkpoint-*/", "training_args.bin", "__pycache__/", "*.pyc"]
 
 _MODELS: dict[str, dict[str, Any]] = {
     "s4_decision": {
@@ -100,86 +89,27 @@ _HYPERPARAMETERS = (
 )
 
 
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(
-            f"{path}: not valid JSON ({exc.msg}, line {exc.lineno}); the file is corrupt"
-        ) from exc
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    records = []
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        if line.strip():
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError as exc:
-                raise ValueError(
-                    f"{path}, line {lineno}: not valid JSON ({exc.msg}); the file is corrupt"
-                ) from exc
-    return records
-
-
-class _Recorded:
-    """Stand-in for every class named in a training_args.bin pickle: keeps the constructor arguments and the
-    state, runs nothing."""
-
-    def __new__(cls, *args: Any, **kwargs: Any) -> _Recorded:  # pickle's NEWOBJ calls __new__, REDUCE both
-        obj = super().__new__(cls)
-        obj.args = args
-        return obj
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        pass
-
-    def __setstate__(self, state: Any) -> None:
-        self.state = state[0] if isinstance(state, tuple) else state
-
-
-class _RecordingUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str) -> type:
-        return type(name, (_Recorded,), {})
-
-    def persistent_load(self, pid: Any) -> None:  # torch tensors: not needed for the arguments
-        return None
-
-
-def _plain(value: Any) -> Any:
-    """A recorded enum member or device -> its value; anything else unchanged."""
-    if isinstance(value, _Recorded):
-        return value.args[0] if len(value.args) == 1 else None
-    return value
+def template_text() -> str:
+    """The card template: the wheel's copy (`hf_s4dm/model_cards/`, package data) or, in a source checkout, the
+    repository's `model_cards/`, where the template is edited."""
+    shipped = resources.files("hf_s4dm") / "model_cards" / TEMPLATE_NAME
+    if shipped.is_file():
+        return shipped.read_text(encoding="utf-8")
+    checkout = Path(__file__).resolve().parents[2] / "model_cards" / TEMPLATE_NAME
+    if checkout.is_file():
+        return checkout.read_text(encoding="utf-8")
+    raise FileNotFoundError(
+        f"model_cards/{TEMPLATE_NAME}: the model card template is missing from the installed package and "
+        "from the source checkout; reinstall hf-s4dm"
+    )
 
 
 def load_training_arguments(output_dir: str | Path) -> dict[str, Any]:
-    """The Trainer's arguments of a checkpoint folder as a plain dict; {} when none are stored.
-
-    Reads `training_args.json` (`TrainingArguments.to_dict()`) when present, else `training_args.bin` with an
-    unpickler that builds no objects and runs no code from the file (the pickle names examples/train.py's own
-    argument class, which a plain `torch.load` cannot find). Raises ValueError when the file is corrupt.
-    """
-    folder = Path(output_dir)
-    as_json = folder / "training_args.json"
-    if as_json.is_file():
-        return dict(_read_json(as_json))
-    as_bin = folder / "training_args.bin"
-    if not as_bin.is_file():
-        return {}
-    try:
-        with zipfile.ZipFile(as_bin) as archive:
-            name = next(n for n in archive.namelist() if n.endswith("/data.pkl") or n == "data.pkl")
-            obj = _RecordingUnpickler(archive.open(name)).load()
-    except (zipfile.BadZipFile, StopIteration, pickle.UnpicklingError, EOFError) as exc:
-        raise ValueError(
-            f"{as_bin}: not a torch-saved TrainingArguments ({type(exc).__name__}); delete it or re-save it "
-            "with torch.save(trainer.args, ...)"
-        ) from exc
-    state = getattr(obj, "state", None)
-    if not isinstance(state, dict):
-        raise ValueError(f"{as_bin}: holds no TrainingArguments fields")
-    return {k: _plain(v) for k, v in state.items()}
+    """The Trainer's arguments of a checkpoint folder as a plain dict (`training_args.json`, which
+    `hf-s4dm train` writes: `TrainingArguments.to_dict()`); {} when the folder has none. The Trainer's
+    `training_args.bin` is a pickle and is not read. Raises ValueError when the file is corrupt."""
+    as_json = Path(output_dir) / "training_args.json"
+    return dict(read_json(as_json)) if as_json.is_file() else {}
 
 
 def _finite(x: Any) -> float | None:
@@ -197,15 +127,8 @@ def evaluation_rows(
     record per target at the last evaluated step), else `final_results.json`; ([], None) when neither exists.
     """
     folder = Path(output_dir)
-    rollouts = folder / "rollouts.jsonl"
-    if rollouts.is_file():
-        records = _read_jsonl(rollouts)
-        for i, rec in enumerate(records):
-            if not isinstance(rec.get("aggregates"), dict) or "step" not in rec or "target_return" not in rec:
-                raise ValueError(
-                    f"{rollouts}, record {i}: expected keys step, target_return, aggregates "
-                    "(written by hf_s4dm.training.DecisionTrainer)"
-                )
+    if (folder / ROLLOUTS_FILE).is_file():
+        records = [rec for _, rec in read_rollouts(folder)]
         if records:
             last_step = max(rec["step"] for rec in records)
             last: dict[float, dict] = {}
@@ -244,10 +167,10 @@ def evaluation_rows(
                         "best_step": best.get(target, (None, None))[1],
                     }
                 )
-            return rows, rollouts.name
+            return rows, ROLLOUTS_FILE
     final = folder / "final_results.json"
     if final.is_file():
-        metrics = _read_json(final)
+        metrics = read_json(final)
         rows = []
         for i, target in enumerate(target_returns or [None]):
             tag = "" if i == 0 else f"_target{i}"
@@ -349,19 +272,15 @@ def render_model_card(
     `output_dir` or its config.json is missing, ValueError when config.json lacks env_id or has an unknown
     model_type or a file is corrupt.
     """
-    if not TEMPLATE_PATH.is_file():
-        raise FileNotFoundError(
-            f"{TEMPLATE_PATH}: the model card template is missing; it ships in the repository's model_cards/ "
-            "folder, so install hf_s4dm from a source checkout (pip install -e .)"
-        )
+    template = template_text()
     folder = Path(output_dir)
     config_path = folder / "config.json"
     if not config_path.is_file():
         raise FileNotFoundError(
             f"{config_path}: not found; output_dir must be a saved checkpoint folder "
-            "(examples/train.py / trainer.save_model() writes config.json there)"
+            "(hf-s4dm train / trainer.save_model() writes config.json there)"
         )
-    config = _read_json(config_path)
+    config = read_json(config_path)
     model_type = config.get("model_type")
     if model_type not in _MODELS:
         raise ValueError(
@@ -380,12 +299,12 @@ def render_model_card(
 
     if trainer_state is None:
         trainer_state = (
-            _read_json(folder / "trainer_state.json") if (folder / "trainer_state.json").is_file() else {}
+            read_json(folder / "trainer_state.json") if (folder / "trainer_state.json").is_file() else {}
         )
     args = dict(training_args) if training_args is not None else load_training_arguments(folder)
     hyperparameters = []
     for k in _HYPERPARAMETERS:
-        value = _plain(args.get(k))
+        value = args.get(k)
         if value is None or (k == "num_train_epochs" and (args.get("max_steps") or 0) > 0):
             continue  # max_steps > 0 overrides the epoch count
         if k == "warmup_steps" and isinstance(value, float) and 0 < value < 1:
@@ -395,7 +314,7 @@ def render_model_card(
         hyperparameters.append(("train_batch_size", trainer_state["train_batch_size"]))
 
     curves = None
-    log = folder / "log.jsonl"
+    log = folder / LOG_FILE
     # a corrupt log raises; a log without losses (logging_steps 0) just gives a card without curves
     if log.is_file() and any("loss" in r or "eval_loss" in r for r in read_log(log)):
         plot_training_curves(log, folder / CURVES_PNG, target_returns=targets, title=model_name)
@@ -454,7 +373,7 @@ def render_model_card(
     episodes, steps = _dataset_size(dataset_id) if dataset_id else (None, None)
     return ModelCard.from_template(
         card_data,
-        template_path=str(TEMPLATE_PATH),
+        template_str=template,
         title=f"{model_name}: {info['label']} on {spec.env_id}",
         summary=info["summary"],
         model_type=model_type,
@@ -512,109 +431,3 @@ def write_model_card(
     path = Path(output_dir) / "README.md"
     card.save(path)
     return path
-
-
-def check_push_access(repo_id: str | None, output_dir: str | Path, token: str | None = None) -> str:
-    """Check, before any training, that `--push_to_hub` can work: the hub is not in offline mode, the repo id
-    is valid, and a token is there, accepted by the hub and allowed to write. Returns the repo id the Trainer
-    will push to: `repo_id` (`--hub_model_id`), or, as the Trainer does without one, the output_dir's folder
-    name, under the token owner's namespace when it has none.
-
-    Raises ValueError saying what is wrong and what to do. The token check is one request (`whoami`).
-    """
-    from huggingface_hub import get_token, is_offline_mode
-    from huggingface_hub.errors import HfHubHTTPError
-
-    name = repo_id or Path(output_dir).absolute().name
-    where = f"--hub_model_id {repo_id}" if repo_id else f"--push_to_hub without --hub_model_id (repo {name!r})"
-    if is_offline_mode():
-        raise ValueError(
-            f"{where}: the hub is in offline mode (HF_HUB_OFFLINE or TRANSFORMERS_OFFLINE is set), so the push "
-            "would fail after training; unset it, or drop --push_to_hub and push the output_dir later with "
-            "hf_s4dm.hub.push_checkpoint"
-        )
-    if name.count("/") > 1:
-        raise ValueError(f"{where}: a hub repo id is 'name' or 'owner/name', got {name!r}")
-    try:
-        validate_repo_id(name)
-    except HFValidationError as exc:
-        raise ValueError(
-            f"{where}: {name!r} is not a valid hub repo id ({exc}); pass --hub_model_id OWNER/NAME"
-        ) from None
-    token = token or get_token()
-    if not token:
-        raise ValueError(
-            f"{where}: no hub token; log in with `hf auth login`, set HF_TOKEN, or pass --hub_token"
-        )
-    try:
-        info = HfApi().whoami(token=token)
-    except HfHubHTTPError as exc:
-        status = getattr(getattr(exc, "response", None), "status_code", None)
-        if status == 401:
-            raise ValueError(
-                f"{where}: the hub rejected the token (401); log in again with `hf auth login` or pass a valid "
-                "--hub_token"
-            ) from None
-        raise ValueError(
-            f"{where}: the hub could not check the token ({exc}); try again, or drop --push_to_hub"
-        ) from None
-    except Exception as exc:  # noqa: BLE001 - no network: the hub client's transport errors (httpx's ConnectError, ...)
-        raise ValueError(
-            f"{where}: the hub could not be reached ({type(exc).__name__}: {exc}); check the network, or drop "
-            "--push_to_hub and push the output_dir later with hf_s4dm.hub.push_checkpoint"
-        ) from None
-    role = ((info.get("auth") or {}).get("accessToken") or {}).get("role")
-    if role == "read":
-        raise ValueError(
-            f"{where}: the token of {info.get('name')!r} is read-only; create a write token at "
-            "https://huggingface.co/settings/tokens and log in with it"
-        )
-    return name if "/" in name else f"{info.get('name')}/{name}"
-
-
-def push_checkpoint(
-    output_dir: str | Path,
-    repo_id: str,
-    private: bool = False,
-    token: str | None = None,
-    commit_message: str = "Upload hf_s4dm checkpoint and model card",
-    dataset_id: str | None = None,
-    model_name: str | None = None,
-    license: str | None = None,
-) -> str:
-    """Write the model card into `output_dir` and upload the folder to the hub model repo `repo_id` (created
-    if needed); returns the repo URL.
-
-    For a run folder already on disk, without a Trainer (a finished run, or one re-evaluated later); during
-    and right after training, use the Trainer's own path (`--push_to_hub`, `trainer.push_to_hub()`), which
-    renders the same card through `DecisionTrainer.create_model_card`.
-
-    Skips `PUSH_IGNORE_PATTERNS` (checkpoint-*/ subfolders, training_args.bin). Raises ValueError for a bad
-    `repo_id` and FileNotFoundError when `output_dir` lacks config.json or model.safetensors, both before any
-    request to the hub.
-    """
-    if not isinstance(repo_id, str) or repo_id.count("/") > 1:
-        raise ValueError(f"push_checkpoint: repo_id must be 'name' or 'owner/name', got {repo_id!r}")
-    try:
-        validate_repo_id(repo_id)
-    except HFValidationError as exc:
-        raise ValueError(f"push_checkpoint: repo_id {repo_id!r} is not a valid hub repo id: {exc}") from exc
-    folder = Path(output_dir)
-    for required in ("config.json", "model.safetensors"):
-        if not (folder / required).is_file():
-            raise FileNotFoundError(
-                f"{folder / required}: not found; push a folder saved by trainer.save_model() "
-                "(examples/train.py's output_dir)"
-            )
-    write_model_card(folder, dataset_id=dataset_id, model_name=model_name, repo_id=repo_id, license=license)
-    api = HfApi(token=token)
-    repo_url = api.create_repo(repo_id, private=private, exist_ok=True, repo_type="model", token=token)
-    api.upload_folder(
-        repo_id=repo_url.repo_id,
-        folder_path=folder,
-        repo_type="model",
-        commit_message=commit_message,
-        ignore_patterns=PUSH_IGNORE_PATTERNS,
-        token=token,
-    )
-    return str(repo_url)
