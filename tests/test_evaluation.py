@@ -11,7 +11,14 @@ import pytest
 from transformers import AutoModel, DecisionTransformerConfig, DecisionTransformerModel
 
 import hf_s4dm  # noqa: F401  (registers the Auto classes)
-from hf_s4dm import BehaviorCloningConfig, BehaviorCloningModel, S4DecisionConfig, S4DecisionModel
+from hf_s4dm import (
+    BehaviorCloningConfig,
+    BehaviorCloningModel,
+    DecisionPolicy,
+    Normalization,
+    S4DecisionConfig,
+    S4DecisionModel,
+)
 from hf_s4dm.envs.experts import get_expert
 from hf_s4dm.envs.make import make_env
 from hf_s4dm.envs.specs import get_spec
@@ -22,24 +29,28 @@ HOPPER_D4RL_RANDOM, HOPPER_D4RL_EXPERT = -20.272305, 3234.3
 HOPPER_SEED_EXPERT = 3511.0
 
 
-def tiny_model(kind: str, env_id: str):
+def unit_statistics(config, return_scale: float = 1000.0):
+    """Mean 0, std 1 and `return_scale` saved in `config`, as training saves the data's statistics."""
+    return Normalization([0.0] * config.state_dim, [1.0] * config.state_dim, return_scale).save_to(config)
+
+
+def tiny_model(kind: str, env_id: str, statistics: bool = True):
     spec = get_spec(env_id)
     common = dict(state_dim=spec.state_dim, act_dim=spec.act_dim, max_ep_len=1000)
     if kind == "s4dm":
-        return S4DecisionModel(
-            S4DecisionConfig(
-                **common, hidden_size=32, n_layer=1, d_state=16, max_length=64, env_id=spec.env_id
-            )
+        config = S4DecisionConfig(**common, hidden_size=32, n_layer=1, d_state=16, max_length=64, env_id=spec.env_id)
+        model = S4DecisionModel(config)
+    elif kind == "dt":
+        config = DecisionTransformerConfig(
+            **common, hidden_size=32, n_layer=1, n_head=1, n_positions=192, env_id=spec.env_id
         )
-    if kind == "dt":
-        return DecisionTransformerModel(
-            DecisionTransformerConfig(
-                **common, hidden_size=32, n_layer=1, n_head=1, n_positions=192, env_id=spec.env_id
-            )
-        )
-    return BehaviorCloningModel(
-        BehaviorCloningConfig(**common, hidden_size=32, n_layer=1, env_id=spec.env_id)
-    )
+        model = DecisionTransformerModel(config)
+    else:
+        config = BehaviorCloningConfig(**common, hidden_size=32, n_layer=1, env_id=spec.env_id)
+        model = BehaviorCloningModel(config)
+    if statistics:
+        unit_statistics(model.config)
+    return model
 
 
 class RecordSteps(gym.Wrapper):
@@ -261,6 +272,7 @@ def test_an_evaluation_during_training_shows_one_progress_bar(tmp_path, capsys):
     from hf_s4dm.training import DecisionTrainer
 
     model = BehaviorCloningModel(BehaviorCloningConfig(state_dim=11, act_dim=3, hidden_size=8, env_id="Hopper-v5"))
+    unit_statistics(model.config)
     rollout_kwargs = dict(env_id="Hopper-v5", n_episodes=2, target_returns=[3600.0, 1800.0], seed=0,
                           context="recurrent", max_episode_steps=15)  # fmt: skip
     args = TrainingArguments(output_dir=str(tmp_path), report_to="none", use_cpu=True, disable_tqdm=False)
@@ -290,3 +302,81 @@ def test_auto_context_is_the_training_context():
     assert auto.context == "5" and [e.episode_return for e in auto.episodes] == window
     model.config.context_length = 0
     assert [e.episode_return for e in evaluate(model, **kwargs).episodes] == recurrent
+
+
+# ------------------------------------------------------------------ DecisionPolicy, the public policy
+
+
+@pytest.mark.parametrize("kind", ["s4dm", "dt", "bc"])
+def test_policy_plays_the_episodes_the_evaluator_plays(tmp_path, kind):
+    """`DecisionPolicy.from_pretrained(folder)` driving one real Hopper-v5 env at a time, with the reward of each
+    step handed back, chooses the actions `evaluate` chose for the same seeds (a batch of envs), and so earns
+    the same returns."""
+    import torch
+
+    torch.manual_seed(0)
+    model = tiny_model(kind, "Hopper-v5")
+    model.config.state_mean = [0.1 * i for i in range(11)]  # statistics that change the inputs
+    model.config.state_std = [1.0 + 0.05 * i for i in range(11)]
+    model.config.target_returns = [3600.0, 1800.0]
+    model.config.context_length = 5
+    model.save_pretrained(tmp_path)
+    log: list = []
+    result = evaluate(
+        AutoModel.from_pretrained(tmp_path), n_episodes=2, seed=11, max_episode_steps=30, progress=False,
+        env_fn=lambda: RecordSteps(make_env("Hopper-v5", max_episode_steps=30), log),
+    )  # fmt: skip
+    policy = DecisionPolicy.from_pretrained(str(tmp_path))
+    assert policy.target_return == 3600.0 and policy.context == ("recurrent" if kind == "bc" else 5)
+    for i, episode in enumerate(result.episodes):
+        env = make_env("Hopper-v5", max_episode_steps=30)
+        obs, _ = env.reset(seed=11 + i)
+        policy.reset()
+        reward, total, actions = None, 0.0, []
+        for _ in range(30):
+            action = policy.act(obs, reward)
+            assert action.shape == (3,) and action.dtype == np.float32
+            actions.append(action.astype(np.float64))
+            obs, reward, terminated, truncated, _ = env.step(action.astype(np.float64))
+            total += float(reward)
+            if terminated or truncated:
+                break
+        env.close()
+        np.testing.assert_allclose(np.stack(actions), np.stack(log[i]["actions"]), rtol=0, atol=1e-6)
+        assert total == pytest.approx(episode.episode_return, abs=1e-6)
+
+
+def test_policy_without_statistics_says_what_to_pass(tmp_path):
+    """A checkpoint whose config has no state statistics (a stock DT from elsewhere) is refused, naming the
+    three fields, unless the caller passes them; then it acts."""
+    model = tiny_model("dt", "Hopper-v5", statistics=False)
+    model.save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="state_mean=..., state_std=..., return_scale=..."):
+        DecisionPolicy.from_pretrained(str(tmp_path), target_return=3600)
+    with pytest.raises(ValueError, match="state_mean"):
+        evaluate(AutoModel.from_pretrained(tmp_path), n_episodes=1, progress=False)
+    with pytest.raises(ValueError, match="target_return"):
+        DecisionPolicy.from_pretrained(str(tmp_path), state_mean=[0.0] * 11, state_std=[1.0] * 11, return_scale=1000)
+    policy = DecisionPolicy.from_pretrained(
+        str(tmp_path), target_return=3600, state_mean=[0.0] * 11, state_std=[1.0] * 11, return_scale=1000
+    )
+    obs, _ = make_env("Hopper-v5").reset(seed=0)
+    assert policy.act(obs).shape == (3,)
+    policy.reset(seed=0)
+    assert policy.act(np.stack([obs, obs])).shape == (2, 3)  # a batch of observations: a batch of actions
+    with pytest.raises(ValueError, match="11 entries|state_dim"):
+        DecisionPolicy(model, target_return=1.0, state_mean=[0.0] * 3, state_std=[1.0] * 3, return_scale=1.0)
+
+
+def test_policy_flattens_a_fetch_goal_observation():
+    """A raw Fetch dict observation acts as its flattened state (observation ⊕ achieved_goal ⊕ desired_goal)."""
+    from hf_s4dm.envs.fetch import flatten_goal_observation
+
+    model = tiny_model("bc", "FetchReach-v4")
+    env = gym.make("FetchReach-v4")
+    raw, _ = env.reset(seed=0)
+    env.close()
+    as_dict = DecisionPolicy(model, target_return=0.0).act(raw)
+    flat = DecisionPolicy(model, target_return=0.0).act(flatten_goal_observation(raw))
+    assert as_dict.shape == (4,)
+    np.testing.assert_array_equal(as_dict, flat)

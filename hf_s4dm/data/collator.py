@@ -21,12 +21,12 @@ import datasets
 import numpy as np
 import torch
 
+from ..models.normalization import Normalization
 from .episodes import get_metadata
 from .iteration import iter_episodes
 from .segments import Sampling, TrajectorySegments
 from .validation import STEP_FIELDS, validate_episode
 
-STATE_STD_EPS = 1e-6
 ACTION_PAD = -10.0
 BATCH_KEYS = ("states", "actions", "rewards", "returns_to_go", "timesteps", "attention_mask", "labels")
 PADDING_SIDES = ("left", "right")  # left: the DT reference
@@ -120,8 +120,7 @@ class DecisionTrajectoryCollator:
         self.state_dim, self.act_dim = state_dim, act_dim
         states = np.concatenate(observations)  # (N, state_dim)
         if state_mean is None or state_std is None:
-            mean = states.mean(0, dtype=np.float64)  # (state_dim,)
-            std = states.std(0, dtype=np.float64) + STATE_STD_EPS
+            norm = Normalization.of_states(states, return_scale)
         else:
             mean, std = np.asarray(state_mean, dtype=np.float64), np.asarray(state_std, dtype=np.float64)
             if mean.shape != (self.state_dim,) or std.shape != (self.state_dim,) or (std <= 0).any():
@@ -129,6 +128,9 @@ class DecisionTrajectoryCollator:
                     f"DecisionTrajectoryCollator: state_mean/state_std need {self.state_dim} entries (std > 0), "
                     f"got shapes {mean.shape}/{std.shape}"
                 )
+            norm = Normalization(mean, std, return_scale)
+        self.normalization = norm  # what the model's config gets: the policy scales its inputs with it
+        mean, std = np.asarray(norm.state_mean), np.asarray(norm.state_std)  # (state_dim,) float64
         self.state_mean, self.state_std = mean, std  # state_std includes the +1e-6
         self.states = ((states - mean) / std).astype(np.float32)  # (N, state_dim)
         self.actions = np.concatenate(actions)  # (N, act_dim)
@@ -245,9 +247,7 @@ class DecisionTrajectoryCollator:
                 f"{where}: config.max_length={config_len} < the longest context {longest} the collator produces; "
                 "raise max_length or lower context_length"
             )
-        config.state_mean = [float(x) for x in self.state_mean]
-        config.state_std = [float(x) for x in self.state_std]
-        config.return_scale = float(self.return_scale)
+        self.normalization.save_to(config)
         config.env_id = self.env_id
         # The training context in environment steps (0 = whole episodes): the evaluator acts with the same one.
         config.context_length = int(self.context_length or 0)

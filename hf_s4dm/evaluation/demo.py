@@ -1,4 +1,5 @@
-"""`hf-s4dm demo`: build an (untrained) S4DM and drive a real MuJoCo episode with recurrent `step` calls."""
+"""`hf-s4dm demo`: build an (untrained) S4DM and drive a real MuJoCo episode with its `DecisionPolicy`, one
+recurrent `step` call per environment step."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mo
     MuJoCo locomotion env or a `max_steps` below 1."""
     from ..envs.specs import get_spec
     from ..models import S4DecisionConfig, S4DecisionModel
+    from .policy import DecisionPolicy
 
     spec = get_spec(env_id)  # unknown id -> ValueError listing the known ones
     if spec.family != "mujoco":
@@ -30,27 +32,24 @@ def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mo
     state_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     torch.manual_seed(seed)
     config = S4DecisionConfig(state_dim=state_dim, act_dim=act_dim, mode=mode, init="legs")
-    model = S4DecisionModel(config).eval()
+    # untrained, so no data statistics: the states go in as they are, returns-to-go in thousands
+    policy = DecisionPolicy(
+        S4DecisionModel(config), target_return=3600.0, state_mean=[0.0] * state_dim, state_std=[1.0] * state_dim,
+        return_scale=1000.0, context="recurrent",
+    )  # fmt: skip
     obs, _ = env.reset(seed=seed)
-    target = torch.tensor([[3600.0 / 1000.0]])  # DT's Hopper target return, divided by the return scale
-    cache, action, total, t, elapsed, first = None, None, 0.0, 0, 0.0, 0.0
+    policy.reset(seed=seed)
+    reward, total, t, elapsed, first = None, 0.0, 0, 0.0, 0.0
     with tqdm(total=max_steps, desc=f"S4DM step() in {env_id}", unit="step") as bar:
         while True:
             start = time.perf_counter()
-            action, cache = model.step(
-                torch.as_tensor(obs, dtype=torch.float32)[None],
-                target,
-                torch.tensor([t]),
-                prev_actions=action,
-                cache=cache,
-            )
+            action = policy.act(obs, reward)  # one recurrent `step` call of the model
             if t == 0:  # the first call discretises the S4 layers and compiles the step (ssm/ssm_compile.py)
                 first = time.perf_counter() - start
             else:
                 elapsed += time.perf_counter() - start
-            obs, reward, terminated, truncated, _ = env.step(action[0].numpy().astype(np.float64))
+            obs, reward, terminated, truncated, _ = env.step(action.astype(np.float64))
             total += float(reward)
-            target = target - float(reward) / 1000.0
             t += 1
             bar.update(1)
             if terminated or truncated:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from ..envs.make import make_env
 from ..envs.specs import get_spec, normalized_score, seed_normalized_score
+from .policy import DecisionPolicy, auto_context, check_context, model_kind
 
 logger = logging.getLogger(__name__)
 
@@ -249,91 +250,6 @@ class EvaluationFaulted(RuntimeError):
     """Every episode of an evaluation faulted: there is no return to report."""
 
 
-def model_kind(model: torch.nn.Module) -> str:
-    """'s4dm', 'dt' or 'bc' from the model's config."""
-    kinds = {"s4_decision": "s4dm", "decision_transformer": "dt", "behavior_cloning": "bc"}
-    model_type = getattr(getattr(model, "config", None), "model_type", None)
-    if model_type not in kinds:
-        raise ValueError(f"cannot evaluate a model of type {model_type!r}; expected one of {sorted(kinds)}")
-    return kinds[model_type]
-
-
-class _Normalizer:
-    """State normalisation and return scale from the checkpoint's config (written by the collator)."""
-
-    def __init__(self, config: Any, state_dim: int, device: torch.device) -> None:
-        mean = getattr(config, "state_mean", None)
-        std = getattr(config, "state_std", None)
-        self.mean = torch.tensor(mean if mean is not None else [0.0] * state_dim, device=device)
-        self.std = torch.tensor(std if std is not None else [1.0] * state_dim, device=device)
-        self.scale = float(getattr(config, "return_scale", None) or 1000.0)
-
-    def states(self, obs: np.ndarray) -> torch.Tensor:
-        return (torch.as_tensor(obs, dtype=torch.float32, device=self.mean.device) - self.mean) / self.std
-
-
-class _RecurrentActor:
-    """S4DM / BC through `model.step`: constant work per environment step."""
-
-    def __init__(self, model: torch.nn.Module) -> None:
-        self.model, self.cache, self.prev = model, None, None
-
-    def act(self, states: torch.Tensor, rtg: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
-        action, self.cache = self.model.step(states, rtg, timesteps, prev_actions=self.prev, cache=self.cache)
-        self.prev = action
-        return action
-
-
-class _WindowActor:
-    """Any model over its last K steps (the Decision Transformer's evaluation, seed 000 Algorithm 3)."""
-
-    def __init__(self, model: torch.nn.Module, K: int, act_dim: int) -> None:
-        self.model, self.K, self.act_dim = model, K, act_dim
-        self.states: list[torch.Tensor] = []
-        self.rtg: list[torch.Tensor] = []
-        self.timesteps: list[torch.Tensor] = []
-        self.actions: list[torch.Tensor] = []
-
-    def act(self, states: torch.Tensor, rtg: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
-        self.states.append(states)
-        self.rtg.append(rtg)
-        self.timesteps.append(timesteps)
-        self.actions.append(
-            torch.zeros(states.shape[0], self.act_dim, device=states.device)
-        )  # a_t unknown yet
-        s = torch.stack(self.states[-self.K :], dim=1)  # (B, k, state_dim), k <= K
-        a = torch.stack(self.actions[-self.K :], dim=1)  # (B, k, act_dim)
-        out = self.model(
-            states=s,
-            actions=a,
-            rewards=torch.zeros(s.shape[0], s.shape[1], 1, device=s.device),
-            returns_to_go=torch.stack(self.rtg[-self.K :], dim=1),  # (B, k, 1)
-            timesteps=torch.stack(self.timesteps[-self.K :], dim=1),  # (B, k)
-            attention_mask=torch.ones(s.shape[0], s.shape[1], dtype=torch.long, device=s.device),
-        )
-        action = out.action_preds[:, -1]  # (B, act_dim)
-        self.actions[-1] = action
-        return action
-
-
-def auto_context(config: Any, kind: str) -> str | int:
-    """The context a model acts with by default: the one it was trained with (`config.context_length`, written
-    by the collator; 0 = whole episodes).
-
-    S4DM trained on K-step segments acts over a K-step window, as the Decision Transformer does. Run as a
-    recurrence over the whole episode it would meet kernel lags it never trained on: on hopper-medium the same
-    checkpoint returned 839 recurrently and 1656 over its 20-step window (results/quality, "context"). S4DM
-    trained on whole episodes acts recurrently, in constant time per step. BC's `step` keeps its own window.
-    Checkpoints without the field: DT 20 steps, the others recurrent.
-    """
-    K = getattr(config, "context_length", None)
-    if kind == "dt":
-        return K or 20
-    if kind == "s4dm" and K:
-        return int(K)
-    return "recurrent"
-
-
 def evaluate(
     model: torch.nn.Module,
     env_id: str | None = None,
@@ -346,6 +262,9 @@ def evaluate(
     progress: bool | tqdm = True,
     num_threads: int | None = 1,
     env_fn: Callable[[], gym.Env] | None = None,
+    state_mean: Sequence[float] | None = None,
+    state_std: Sequence[float] | None = None,
+    return_scale: float | None = None,
 ) -> EvaluationResult:
     """Roll out `model` for `n_episodes` seeded episodes (seed + i) at once; returns the records and aggregates.
 
@@ -358,7 +277,9 @@ def evaluate(
     `FaultTolerantEnv`, so a copy that raises or goes non-finite ends only its own episode. Fetch success is
     recorded at every step, so `max_episode_steps=100` gives success at both 50 and 100 steps. `progress`
     shows a bar over the environment steps; given a `tqdm` bar instead, the rollout advances that bar by its
-    horizon (so one bar can follow several rollouts) and leaves it open.
+    horizon (so one bar can follow several rollouts) and leaves it open. The model acts through a
+    `DecisionPolicy` (normalisation, returns-to-go, context); `state_mean`, `state_std` and `return_scale`
+    are for a model whose config lacks them (ValueError otherwise).
     """
     kind = model_kind(model)
     config = model.config
@@ -382,12 +303,7 @@ def evaluate(
         )
     if context == "auto":
         context = auto_context(config, kind)
-    if context == "recurrent" and kind == "dt":
-        raise ValueError("evaluate: the Decision Transformer has no recurrent mode; use context=K (e.g. 20)")
-    if context != "recurrent" and (not isinstance(context, int) or context < 1):
-        raise ValueError(
-            f"evaluate: context must be 'auto', 'recurrent' or a positive int K, got {context!r}"
-        )
+    check_context(context, kind, where="evaluate")
     if target_return is None:
         targets = getattr(config, "target_returns", None)
         target_return = float(targets[0]) if targets else spec.target_return_high
@@ -395,11 +311,10 @@ def evaluate(
     env_kwargs = {"reward_type": reward_type} if spec.family == "fetch" else {}
 
     check_finite_parameters(model)
-    device = next(model.parameters()).device
     was_training = model.training
-    model.eval()
-    norm = _Normalizer(config, spec.state_dim, device)
-    max_ep_len = getattr(config, "max_ep_len", 4096)
+    policy = DecisionPolicy(
+        model, target_return, state_mean=state_mean, state_std=state_std, return_scale=return_scale, context=context
+    )  # puts the model in eval mode; restored below
     horizon = max_episode_steps or spec.max_episode_steps
     if env_fn is None:
 
@@ -411,14 +326,13 @@ def evaluate(
         autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP,
     )
     records = [EpisodeRecord(seed=seed + i) for i in range(n_episodes)]
-    actor = _RecurrentActor(model) if context == "recurrent" else _WindowActor(model, context, spec.act_dim)
     start = time.perf_counter()
     threads = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     try:
         obs, reset_info = venv.reset(seed=[seed + i for i in range(n_episodes)])
-        rtg = torch.full((n_episodes, 1), target_return / norm.scale, device=device)
+        reward = None  # the reward of the previous action: the policy lowers its returns-to-go by it
         done = np.zeros(n_episodes, dtype=bool)
         if "fault" in reset_info:
             for i in np.flatnonzero(reset_info["_fault"]):
@@ -430,30 +344,25 @@ def evaluate(
             else progress
         )
         steps_done = 0
-        with torch.inference_mode():
-            for t in range(horizon):
-                timesteps = torch.full((n_episodes,), min(t, max_ep_len - 1), dtype=torch.long, device=device)
-                action = actor.act(norm.states(obs), rtg, timesteps)  # (n, act_dim)
-                obs, reward, terminated, truncated, info = venv.step(
-                    action.float().cpu().numpy().astype(np.float64)
-                )
-                for i in np.flatnonzero(~done):
-                    rec = records[i]
-                    rec.episode_return += float(reward[i])
-                    rec.length += 1
-                    if "fault" in info and info.get("_fault", np.zeros(n_episodes, bool))[i]:
-                        rec.fault = str(info["fault"][i])
-                    if "is_success" in info and info.get("_is_success", np.ones(n_episodes, bool))[i]:
-                        success = bool(info["is_success"][i])
-                        rec.success = success
-                        if success and rec.first_success_step is None:
-                            rec.first_success_step = t
-                done |= terminated | truncated
-                rtg = rtg - torch.as_tensor(reward, dtype=torch.float32, device=device)[:, None] / norm.scale
-                bar.update(1)
-                steps_done += 1
-                if done.all():
-                    break
+        for t in range(horizon):
+            action = policy.act(obs, reward)  # (n, act_dim)
+            obs, reward, terminated, truncated, info = venv.step(action.astype(np.float64))
+            for i in np.flatnonzero(~done):
+                rec = records[i]
+                rec.episode_return += float(reward[i])
+                rec.length += 1
+                if "fault" in info and info.get("_fault", np.zeros(n_episodes, bool))[i]:
+                    rec.fault = str(info["fault"][i])
+                if "is_success" in info and info.get("_is_success", np.ones(n_episodes, bool))[i]:
+                    success = bool(info["is_success"][i])
+                    rec.success = success
+                    if success and rec.first_success_step is None:
+                        rec.first_success_step = t
+            done |= terminated | truncated
+            bar.update(1)
+            steps_done += 1
+            if done.all():
+                break
         if own_bar:
             bar.close()
         else:

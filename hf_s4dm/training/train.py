@@ -32,6 +32,7 @@ from transformers import TrainingArguments, set_seed
 from ..data import DecisionTrajectoryCollator, episodes_fingerprint, get_metadata, load_episodes, summarize
 from ..envs.specs import get_spec
 from ..hub.push import check_push_access
+from ..models.normalization import Normalization
 from . import hp_search
 from .arguments import (
     ARCHITECTURE_FIELDS,
@@ -197,11 +198,9 @@ def train(model_args, data_args, eval_args, training_args, search_args, space) -
     normalisation = {}
     if init_config is not None:
         # the checkpoint's state normalisation and return scale: its weights were learned on those inputs
-        if getattr(init_config, "state_mean", None) is not None and getattr(init_config, "state_std", None):
-            normalisation = {"state_mean": init_config.state_mean, "state_std": init_config.state_std}
-        collator_kwargs["return_scale"] = (
-            data_args.return_scale or getattr(init_config, "return_scale", None) or spec.return_scale
-        )
+        norm = Normalization.from_config(init_config, return_scale=data_args.return_scale)
+        normalisation = {"state_mean": norm.state_mean, "state_std": norm.state_std}
+        collator_kwargs["return_scale"] = norm.return_scale
     collator = DecisionTrajectoryCollator(train_episodes, context_length=K, **collator_kwargs, **normalisation)
     world = max(training_args.world_size, 1)
     global_batch = (
