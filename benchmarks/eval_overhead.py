@@ -102,6 +102,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
                 mode=args.mode,
                 init=init,
                 env_id=ENV_ID,
+                state_mean=[0.0] * 11,  # untrained: the states go in as they are
+                state_std=[1.0] * 11,
             )
         )
     evaluate(model, env_id=ENV_ID, n_episodes=2, max_episode_steps=5, progress=False)  # warm-up

@@ -207,7 +207,10 @@ def test_evaluate_reports_success_on_delayed_credit():
         env_id=delayed_credit_id(100),
     )
     torch.manual_seed(0)
-    result = evaluate(S4DecisionModel(config), n_episodes=8, target_return=1.0, progress=False)
+    result = evaluate(  # an untrained model: no data statistics, so the states go in as they are
+        S4DecisionModel(config), n_episodes=8, target_return=1.0, progress=False, state_mean=[0.0] * 9,
+        state_std=[1.0] * 9,
+    )  # fmt: skip
     aggregates = result.aggregates()
     assert aggregates["episodes"] == 8 and aggregates["length_mean"] == 100
     successes = [e.success for e in result.episodes]

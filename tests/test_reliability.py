@@ -269,7 +269,7 @@ def test_concurrent_data_builds_wait_for_one_another_and_reuse_the_dataset(tmp_p
 def _hopper_model() -> S4DecisionModel:
     torch.manual_seed(0)
     cfg = S4DecisionConfig(state_dim=11, act_dim=3, hidden_size=16, n_layer=1, d_state=8, max_ep_len=1000,
-                           max_length=20, env_id="Hopper-v5")  # fmt: skip
+                           max_length=20, env_id="Hopper-v5", state_mean=[0.0] * 11, state_std=[1.0] * 11)  # fmt: skip
     return S4DecisionModel(cfg).eval()
 
 

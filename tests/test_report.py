@@ -154,7 +154,8 @@ def test_evaluate_command_saves_records_per_checkpoint_and_target(runs, tmp_path
 def test_fetch_report_gives_success_at_50_and_100(tmp_path):
     model_dir = tmp_path / "bc-fetchreach"
     BehaviorCloningModel(
-        BehaviorCloningConfig(state_dim=16, act_dim=4, hidden_size=16, n_layer=1, env_id="FetchReach-v4")
+        BehaviorCloningConfig(state_dim=16, act_dim=4, hidden_size=16, n_layer=1, env_id="FetchReach-v4",
+                              state_mean=[0.0] * 16, state_std=[1.0] * 16)  # fmt: skip
     ).save_pretrained(model_dir)
     doc = evaluate_checkpoints(
         [model_dir],

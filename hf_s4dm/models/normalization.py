@@ -66,10 +66,12 @@ class Normalization:
         missing = [k for k in FIELDS if values[k] is None]
         if missing:
             name = getattr(config, "_name_or_path", None) or type(config).__name__
+            what = {"state_mean": "the training data's state mean", "state_std": "its state std",
+                    "return_scale": "the returns-to-go divisor, e.g. 1000 for the MuJoCo tasks"}  # fmt: skip
             raise ValueError(
                 f"{name}: the checkpoint's config has no {', '.join(missing)}, which the model's inputs were scaled "
-                f"with in training; pass {', '.join(f'{k}=...' for k in missing)} (the training data's state mean "
-                "and std, and the returns-to-go divisor, e.g. 1000 for the MuJoCo tasks)"
+                f"with in training; pass {', '.join(f'{k}=...' for k in missing)} "
+                f"({'; '.join(what[k] for k in missing)})"
             )
         norm = cls(values["state_mean"], values["state_std"], values["return_scale"])
         state_dim = getattr(config, "state_dim", None)
