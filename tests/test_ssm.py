@@ -116,18 +116,22 @@ def test_causality(mode: str, init: str) -> None:
     assert d[:, :k].max() <= 1e-6 * d[:, k:].max()
 
 
-def test_causality_check_catches_a_bidirectional_layer() -> None:
+def test_causality_check_catches_a_layer_that_sees_the_future() -> None:
+    """The check above can fail: the same layer run backwards in time (output t reads inputs t..L) is caught."""
     torch.manual_seed(5)
     L, k = 300, 157
-    layer = S4Layer(6, d_state=32, mode="diag", bidirectional=True)
+    layer = S4Layer(6, d_state=32, mode="diag")
+
+    def backwards(u: torch.Tensor) -> torch.Tensor:
+        return layer(u.flip(1)).flip(1)
+
     u = torch.randn(2, L, 6)
     v = u.clone()
     v[:, k] += 5.0
     with torch.no_grad():
-        d = (layer(v) - layer(u)).abs()
-    assert d[:, :k].max() > 1e-3 * d[:, k:].max()  # the backward kernel does see the future
-    with pytest.raises(ValueError, match="bidirectional"):
-        layer.setup_step()
+        d = (backwards(v) - backwards(u)).abs()
+    assert d[:, :k].max() > 1e-3 * d[:, k:].max()
+    assert not hasattr(layer, "bidirectional")  # the backward kernel is gone: S4Layer is causal only
 
 
 @pytest.mark.parametrize("d_state", [64, 256])

@@ -17,19 +17,9 @@ def n_positions(max_length: int) -> int:
     return TOKENS_PER_STEP * max_length
 
 
-def dt_config(
-    *, state_dim: int, act_dim: int, max_ep_len: int, max_length: int, hidden_size: int, n_layer: int,
-    n_head: int, dropout: float,
-) -> DecisionTransformerConfig:  # fmt: skip
-    """The stock config for contexts of up to `max_length` steps, `dropout` on residuals, embeddings and attention
-    (at least GPT-2's 1024 positions, as the DT reference)."""
-    return DecisionTransformerConfig(
-        state_dim=state_dim,
-        act_dim=act_dim,
-        max_ep_len=max_ep_len,
-        hidden_size=hidden_size,
-        n_layer=n_layer,
-        n_head=n_head,
-        n_positions=max(1024, n_positions(max_length)),
-        **dict.fromkeys(DROPOUT_FIELDS, dropout),
-    )
+def dt_config(*, max_length: int, dropout: float, **sizes: int) -> DecisionTransformerConfig:
+    """The stock config for contexts of up to `max_length` steps (at least GPT-2's 1024 positions, as the DT
+    reference), `dropout` on residuals, embeddings and attention; `sizes`: state_dim, act_dim, max_ep_len,
+    hidden_size, n_layer, n_head."""
+    positions = max(1024, n_positions(max_length))
+    return DecisionTransformerConfig(**sizes, n_positions=positions, **dict.fromkeys(DROPOUT_FIELDS, dropout))

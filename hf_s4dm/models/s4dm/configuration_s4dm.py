@@ -5,10 +5,11 @@ from __future__ import annotations
 from huggingface_hub.dataclasses import strict
 from transformers import PreTrainedConfig
 
-MODES = ("dplr", "diag")
-INITS = {"dplr": ("legs",), "diag": ("lin", "inv", "legs")}
+from .ssm import ACTIVATIONS as BLOCK_ACTIVATIONS
+from .ssm import INITS, MODES
+
 TOKEN_LAYOUTS = ("interleaved", "fused")
-ACTIVATIONS = ("gelu", "relu", "silu", "tanh", "identity")
+ACTIVATIONS = tuple(BLOCK_ACTIVATIONS)  # the S4 block's
 
 
 @strict

@@ -87,11 +87,7 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
     """Return-conditioned S4 sequence model over (R̂_t, s_t, a_t) tokens; the action is read at the state token."""
 
     def __init__(self, config: S4DecisionConfig):
-        super().__init__(config)
-        if (
-            config.bidirectional
-        ):  # the config refuses it too; a checkpoint edited by hand must not slip through
-            raise ValueError("S4DecisionModel needs a causal kernel: set bidirectional=False")
+        super().__init__(config)  # the config refuses bidirectional=True: S4Layer is causal only
         H = config.hidden_size
         self.hidden_size = H
         self.embed_timestep = nn.Embedding(config.max_ep_len, H)

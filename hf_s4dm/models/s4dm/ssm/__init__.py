@@ -6,15 +6,18 @@ Files here import only torch, numpy, the standard library and each other (single
 are copied flat into `trust_remote_code` checkpoints.
 """
 
-from .ssm_block import S4Block
+from .ssm_block import ACTIVATIONS, S4Block
 from .ssm_compile import CompiledFunction, compiled
 from .ssm_kernel_diag import S4DKernel
 from .ssm_kernel_dplr import S4DPLRKernel
-from .ssm_layer import S4Layer
+from .ssm_layer import INITS, MODES, S4Layer
 from .ssm_optim import register_ssm_parameter, ssm_parameter_groups
 from .ssm_step_real import RealRun, run, zero_state
 
 __all__ = [
+    "ACTIVATIONS",
+    "INITS",
+    "MODES",
     "CompiledFunction",
     "RealRun",
     "S4Block",

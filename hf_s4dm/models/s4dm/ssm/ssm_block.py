@@ -41,7 +41,7 @@ class S4Block(nn.Module):
             raise ValueError(f"S4Block: dropout must be in [0, 1), got {dropout}")
         self.d_model, self.prenorm = d_model, prenorm
         self.norm = nn.LayerNorm(d_model, eps=layer_norm_epsilon)
-        self.layer = S4Layer(d_model, d_state, mode, init, dt_min, dt_max, l_max, lr, bidirectional=False)
+        self.layer = S4Layer(d_model, d_state, mode, init, dt_min, dt_max, l_max, lr)
         self.activation = ACTIVATIONS[activation]()
         self.dropout = nn.Dropout(dropout)
         self.output_linear = nn.Linear(d_model, 2 * d_model)

@@ -28,14 +28,19 @@ def hippo_legs(N: int) -> tuple[torch.Tensor, torch.Tensor]:
     return A, r.clone()
 
 
+def check_d_state(N: int) -> None:
+    """The SSM state size: a positive even number, since the modes come in complex-conjugate pairs."""
+    if isinstance(N, bool) or not isinstance(N, int) or N < 2 or N % 2:
+        raise ValueError(f"d_state={N!r} must be a positive even number: the SSM modes come in complex-conjugate pairs")
+
+
 def nplr_legs(N: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """HiPPO-LegS as A = V (Λ - P P*) V*, keeping one mode of each complex-conjugate pair.
 
     Returns (Λ, P, B, V): Λ, P, B of shape (N/2,) and V (N, N/2), complex128 on the CPU. In the conj-expanded
     basis [V, conj(V)] (unitary) the full A is diag(Λ, conj Λ) - p p* with p = (P, conj P), and B = (B, conj B).
     """
-    if N % 2:
-        raise ValueError(f"d_state={N} must be even: the SSM modes come in complex-conjugate pairs")
+    check_d_state(N)
     A, B = hippo_legs(N)
     P = torch.sqrt(torch.arange(N, dtype=torch.float64, device="cpu") + 0.5)  # (N,) rank-1 correction of LegS
     AP = A + P[:, None] * P[None, :]  # (N, N) = -1/2 I + skew-symmetric
@@ -63,8 +68,7 @@ def diag_init(N: int, init: str) -> tuple[torch.Tensor, torch.Tensor]:
     lin: A_n = -1/2 + iπn (S4D-Lin); inv: A_n = -1/2 + i N/π (N/(2n+1) - 1) (S4D-Inv); legs: Λ and V*B of
     HiPPO-LegS's normal-plus-low-rank form (S4D-LegS). lin and inv take B = 1.
     """
-    if N % 2:
-        raise ValueError(f"d_state={N} must be even: the SSM modes come in complex-conjugate pairs")
+    check_d_state(N)
     n = torch.arange(N // 2, dtype=torch.float64, device="cpu")
     if init == "legs":
         Lam, _, B, _ = nplr_legs(N)

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
+from .ssm_init import check_d_state
 from .ssm_kernel_diag import S4DKernel
 from .ssm_kernel_dplr import S4DPLRKernel
 from .ssm_step_cache import StepCache
@@ -19,9 +19,9 @@ INITS = {"dplr": ("legs",), "diag": ("lin", "inv", "legs")}
 class S4Layer(nn.Module):
     """y = K * u + D u per channel, K from an S4 kernel (`mode="dplr"`: S4, `"diag"`: S4D).
 
-    Causal unless `bidirectional=True`, which adds a second kernel running backwards in time (as in
-    state-spaces/s4): then outputs see the future, and there is no recurrent `step`. Decision models must not
-    use it. `l_max` bounds the sequence length for dplr (its C̃ is tied to it); diag has no bound.
+    Causal: output t sees inputs up to t only (state-spaces/s4's bidirectional variant, whose second kernel runs
+    backwards in time, has no place in a decision model and is not here). `l_max` bounds the sequence length
+    for dplr (its C̃ is tied to it); diag has no bound.
     """
 
     def __init__(
@@ -34,27 +34,20 @@ class S4Layer(nn.Module):
         dt_max: float = 1e-1,
         l_max: int = 1024,
         lr: float = 1e-3,
-        bidirectional: bool = False,
     ):
         super().__init__()
         if d_model < 1:
             raise ValueError(f"S4Layer: d_model must be >= 1, got {d_model}")
-        if d_state < 2 or d_state % 2:
-            raise ValueError(
-                f"S4Layer: d_state={d_state} must be a positive even number (conjugate-pair modes)"
-            )
+        check_d_state(d_state)
         if mode not in MODES:
             raise ValueError(f"S4Layer: unknown mode {mode!r}, choose one of {MODES}")
         if init not in INITS[mode]:
             raise ValueError(f"S4Layer: mode {mode!r} supports init in {INITS[mode]}, got {init!r}")
         if not 0 < dt_min < dt_max:
             raise ValueError(f"S4Layer: need 0 < dt_min < dt_max, got dt_min={dt_min}, dt_max={dt_max}")
-        self.d_model, self.d_state, self.mode, self.bidirectional = d_model, d_state, mode, bidirectional
-        channels = (
-            2 * d_model if bidirectional else d_model
-        )  # the backward kernel's channels follow the forward ones
+        self.d_model, self.d_state, self.mode = d_model, d_state, mode
         common = {
-            "d_model": channels,
+            "d_model": d_model,
             "d_state": d_state,
             "init": init,
             "dt_min": dt_min,
@@ -72,11 +65,7 @@ class S4Layer(nn.Module):
                 f"S4Layer: input must be (batch, length, d_model={self.d_model}), got {tuple(u.shape)}"
             )
         L = u.shape[1]
-        k = self.kernel(L)  # (H, L) or (2H, L)
-        if self.bidirectional:
-            k_fwd, k_bwd = k[: self.d_model], k[self.d_model :]  # (H, L) each
-            # The backward taps sit at the end of the 2L circle: tap l reaches u_{t+l+1}, strictly the future.
-            k = F.pad(k_fwd, (0, L)) + F.pad(k_bwd.flip(-1), (L, 0))  # (H, 2L)
+        k = self.kernel(L)  # (H, L)
         x = u.transpose(1, 2).float()  # (B, H, L)
         # n = 2L: zero padding turns the circular FFT convolution into a linear (causal) one.
         k_f = torch.fft.rfft(k, n=2 * L)  # (H, L+1)
@@ -86,16 +75,11 @@ class S4Layer(nn.Module):
         return y.transpose(1, 2).to(u.dtype)  # (B, L, H)
 
     # ------------------------------------------------------------------ recurrence
-    def _check_recurrent(self) -> None:
-        if self.bidirectional:
-            raise ValueError("S4Layer: a bidirectional layer sees the future and has no recurrent step")
-
     def setup_step(self, force: bool = False) -> None:
         """Discretise the kernel for `step`; `default_state` forces it at the start of every rollout.
 
         Without `force` it is a no-op while the parameter signature is unchanged (the mid-rollout fast path).
         """
-        self._check_recurrent()
         self.kernel.setup_step(force)
         if force or not self._runs.fresh(self):
             self._runs.store(self)  # closed forms per run length, built on first use
@@ -106,7 +90,6 @@ class S4Layer(nn.Module):
         A rollout starts here, so this also rebuilds the step matrices from the parameters as they are now
         (see ssm_step_cache: the rule that keeps them from outliving a weight change).
         """
-        self._check_recurrent()
         self.setup_step(force=True)
         return self.kernel.default_state(batch_size, device)
 
@@ -114,7 +97,6 @@ class S4Layer(nn.Module):
     def step(self, u: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One token u (B, H), or a run of consecutive tokens (B, c, H) -> (y of the same shape, new state);
         equals `forward` position by position. Inference only."""
-        self._check_recurrent()
         single = u.dim() == 2
         if single:
             u = u[:, None]  # (B, 1, H)
@@ -152,6 +134,5 @@ class S4Layer(nn.Module):
         """The closed form of a run of `c` tokens (only the last one's output with `last_only`) in the real
         layout of the compiled step (ssm_step_real), checked against the parameters as they are now (rebuilt if
         they changed): call it at a rollout's start."""
-        self._check_recurrent()
         self.kernel.setup_step(force=True)
         return real_run(build_closed_form(self.kernel.transition(self.D), c, last_only))
