@@ -33,6 +33,7 @@ from ..models.normalization import Normalization
 
 _KINDS = {"s4_decision": "s4dm", "decision_transformer": "dt", "behavior_cloning": "bc"}
 DT_DEFAULT_WINDOW = 20  # the DT reference's K, for checkpoints that do not record their context
+POLICY_KWARGS = ("state_mean", "state_std", "return_scale", "context")  # DecisionPolicy's own keywords
 
 
 def model_kind(model: torch.nn.Module) -> str:
@@ -151,28 +152,16 @@ class DecisionPolicy:
         self.reset()
 
     @classmethod
-    def from_pretrained(
-        cls,
-        path_or_id: str,
-        target_return: float | None = None,
-        *,
-        state_mean: Sequence[float] | None = None,
-        state_std: Sequence[float] | None = None,
-        return_scale: float | None = None,
-        context: str | int = "auto",
-        **model_kwargs: Any,
-    ) -> DecisionPolicy:
-        """The policy of the checkpoint in `path_or_id` (a folder or a hub id), loaded with
-        `AutoModel.from_pretrained(path_or_id, **model_kwargs)` (e.g. `trust_remote_code=True`, `revision=`)."""
+    def from_pretrained(cls, path_or_id: str, target_return: float | None = None, **kwargs: Any) -> DecisionPolicy:
+        """The policy of the checkpoint in `path_or_id` (a folder or a hub id). `state_mean`, `state_std`,
+        `return_scale` and `context` go to the policy (see the class); every other keyword to
+        `AutoModel.from_pretrained` (e.g. `trust_remote_code=True`, `revision=`)."""
         from transformers import AutoModel
 
         import hf_s4dm  # noqa: F401  (registers S4DM and BC with the Auto classes)
 
-        model = AutoModel.from_pretrained(path_or_id, **model_kwargs)
-        return cls(
-            model, target_return, state_mean=state_mean, state_std=state_std, return_scale=return_scale,
-            context=context,
-        )  # fmt: skip
+        policy_kwargs = {k: kwargs.pop(k) for k in POLICY_KWARGS if k in kwargs}
+        return cls(AutoModel.from_pretrained(path_or_id, **kwargs), target_return, **policy_kwargs)
 
     @property
     def return_scale(self) -> float:

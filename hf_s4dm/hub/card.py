@@ -112,6 +112,10 @@ def load_training_arguments(output_dir: str | Path) -> dict[str, Any]:
     return dict(read_json(as_json)) if as_json.is_file() else {}
 
 
+# the aggregates of an evaluation that the card's table shows, per target
+_ROW_METRICS = ("return_mean", "return_std", "return_sem", "normalized_score", "seed_normalized_score", "success_rate")
+
+
 def _finite(x: Any) -> float | None:
     return float(x) if isinstance(x, (int, float)) and math.isfinite(x) else None
 
@@ -154,14 +158,7 @@ def evaluation_rows(
                         "episodes": agg.get("episodes"),
                         **{
                             k: _finite(agg.get(k))
-                            for k in (
-                                "return_mean",
-                                "return_std",
-                                "return_sem",
-                                "normalized_score",
-                                "seed_normalized_score",
-                                "success_rate",
-                            )
+                            for k in _ROW_METRICS
                         },
                         "best_return_mean": best.get(target, (None, None))[0],
                         "best_step": best.get(target, (None, None))[1],
@@ -184,14 +181,7 @@ def evaluation_rows(
                     "episodes": int(metrics.get(f"eval_episodes{tag}", 0)) or None,
                     **{
                         k: _finite(metrics.get(f"eval_{k}{tag}"))
-                        for k in (
-                            "return_mean",
-                            "return_std",
-                            "return_sem",
-                            "normalized_score",
-                            "seed_normalized_score",
-                            "success_rate",
-                        )
+                        for k in _ROW_METRICS
                     },
                     "best_return_mean": None,
                     "best_step": None,
@@ -407,27 +397,10 @@ def render_model_card(
     )
 
 
-def write_model_card(
-    output_dir: str | Path,
-    dataset_id: str | None = None,
-    model_name: str | None = None,
-    repo_id: str | None = None,
-    license: str | None = None,
-    tags: list[str] | None = None,
-    trainer_state: dict[str, Any] | None = None,
-    training_args: dict[str, Any] | None = None,
-) -> Path:
-    """Render the card (see `render_model_card`) and save it as `output_dir/README.md`; returns that path."""
-    card = render_model_card(
-        output_dir,
-        dataset_id=dataset_id,
-        model_name=model_name,
-        repo_id=repo_id,
-        license=license,
-        tags=tags,
-        trainer_state=trainer_state,
-        training_args=training_args,
-    )
+def write_model_card(output_dir: str | Path, **kwargs: Any) -> Path:
+    """Render the card (`render_model_card(output_dir, **kwargs)`) and save it as `output_dir/README.md`; returns
+    that path."""
+    card = render_model_card(output_dir, **kwargs)
     path = Path(output_dir) / "README.md"
     card.save(path)
     return path
