@@ -44,7 +44,7 @@ def run_demo(env_id: str = "Hopper-v5", max_steps: int = 1000, seed: int = 0, mo
         while True:
             start = time.perf_counter()
             action = policy.act(obs, reward)  # one recurrent `step` call of the model
-            if t == 0:  # the first call discretises the S4 layers and compiles the step (ssm/ssm_compile.py)
+            if t == 0:  # the first call discretises the S4 layers and compiles the step (models/s4dm/ssm/ssm_compile.py)
                 first = time.perf_counter() - start
             else:
                 elapsed += time.perf_counter() - start

@@ -1,6 +1,6 @@
 """The report of seeds 000 and 001 from saved evaluations: markdown tables and PNG plots.
 
-Inputs are run folders of `examples/train.py` (`rollouts.jsonl`: one line per evaluation and target;
+Inputs are run folders of `hf-s4dm train` (`rollouts.jsonl`: one line per evaluation and target;
 `config.json`: model type, env id, target returns; `log.jsonl`: losses) and JSON files of `hf-s4dm evaluate`.
 Evaluations are grouped by (environment, model, target) over runs (one run = one training seed) and by
 training iteration (the optimiser step of the evaluation).

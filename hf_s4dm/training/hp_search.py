@@ -1,6 +1,6 @@
 """Seed 000's Table 3 grid through `Trainer.hyperparameter_search` (optuna backend, grid sampler).
 
-`examples/train.py --hp_search` passes the Trainer a `model_init` and these pieces: the search space (a JSON
+`hf-s4dm train --hp_search` passes the Trainer a `model_init` and these pieces: the search space (a JSON
 object of lists, default seed 000's grid: learning rate x d_state x n_layer), the objective (the last
 evaluation's normalised score, as the Trainer reports it after every evaluation) and an optuna study in a
 SQLite file in the output folder. The study is resumable: a second invocation with the same space runs only
