@@ -30,6 +30,7 @@ from minari.dataset.minari_dataset import parse_dataset_id
 from minari.storage import get_dataset_path
 from tqdm.auto import tqdm
 
+from ..checks import is_int_at_least
 from ..envs.policies import MixturePolicy, Policy, RandomPolicy
 from ..envs.specs import get_spec, minari_reference_scores
 
@@ -126,11 +127,9 @@ def make_recording_env(env_id: str, max_episode_steps: int | None = None, **kwar
 
 
 def _check_arguments(dataset_id: str, n_episodes: int, max_episode_steps: int | None) -> None:
-    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or n_episodes < 1:
+    if not is_int_at_least(n_episodes):
         raise ValueError(f"collect: n_episodes must be a positive integer, got {n_episodes!r}")
-    if max_episode_steps is not None and (
-        isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1
-    ):
+    if max_episode_steps is not None and not is_int_at_least(max_episode_steps):
         raise ValueError(
             f"collect: max_episode_steps must be a positive integer or None, got {max_episode_steps!r}"
         )

@@ -70,6 +70,7 @@ from filelock import FileLock, Timeout
 from minari.storage import get_dataset_path
 from safetensors import safe_open
 
+from ..checks import is_int_at_least
 from ..envs.policies import Policy, RandomPolicy
 from .collect import collect, make_policy, make_recording_env, register_policy
 
@@ -388,11 +389,9 @@ def reference_dataset_id(
 ) -> str:
     """The Minari id `build_reference_dataset` writes, e.g. "hf_s4dm/hopper/medium-20ep-s0-1a2b3c4d-v0"."""
     entry = get_reference(name)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+    if not is_int_at_least(seed, 0):
         raise ValueError(f"{name}: seed must be an integer >= 0, got {seed!r}")
-    if max_episode_steps is not None and (
-        isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1
-    ):
+    if max_episode_steps is not None and not is_int_at_least(max_episode_steps):
         raise ValueError(
             f"{name}: max_episode_steps must be a positive integer or None, got {max_episode_steps!r}"
         )

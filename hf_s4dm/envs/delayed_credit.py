@@ -31,6 +31,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ..checks import is_int_at_least
+
 HORIZONS = (100, 1000, 10_000)
 N_CUES = 4
 
@@ -49,9 +51,9 @@ class DelayedCreditEnv(gym.Env):
     def __init__(
         self, horizon: int = 1000, n_cues: int = N_CUES, distractors: bool = True, cue_steps: int = 1
     ) -> None:
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 2:
+        if not is_int_at_least(horizon, 2):
             raise ValueError(f"DelayedCreditEnv: horizon must be an integer >= 2, got {horizon!r}")
-        if isinstance(n_cues, bool) or not isinstance(n_cues, int) or n_cues < 2:
+        if not is_int_at_least(n_cues, 2):
             raise ValueError(f"DelayedCreditEnv: n_cues must be an integer >= 2, got {n_cues!r}")
         if isinstance(cue_steps, bool) or not isinstance(cue_steps, int) or not 1 <= cue_steps < horizon:
             raise ValueError(

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from ..checks import is_int_at_least
 from .fetch import goal_reward
 from .specs import EnvSpec, get_spec
 
@@ -317,7 +318,7 @@ def rollout_expert(
 
     from .make import make_env
 
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+    if not is_int_at_least(episodes):
         raise ValueError(f"rollout_expert({env_id!r}): episodes must be a positive integer, got {episodes!r}")
     expert = get_expert(env_id)
     env = make_env(expert.spec.env_id, reward_type="dense", flatten=False)

@@ -23,6 +23,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ..checks import is_int_at_least
+
 GRAPH_ENV_ID = "GraphShortestPath-v0"
 N_NODES = 20
 EDGE_PROB = 0.1
@@ -58,7 +60,7 @@ class GraphShortestPathEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, n_nodes: int = N_NODES, edge_prob: float = EDGE_PROB, graph_seed: int = 0) -> None:
-        if isinstance(n_nodes, bool) or not isinstance(n_nodes, int) or n_nodes < 2:
+        if not is_int_at_least(n_nodes, 2):
             raise ValueError(f"GraphShortestPathEnv: n_nodes must be an integer >= 2, got {n_nodes!r}")
         if not 0.0 < edge_prob <= 1.0:
             raise ValueError(f"GraphShortestPathEnv: edge_prob must be in (0, 1], got {edge_prob!r}")

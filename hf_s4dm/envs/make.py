@@ -9,6 +9,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from ..checks import is_int_at_least
 from .fetch import FlattenGoalObservation, RewardType
 from .specs import EnvSpec, get_spec, known_env_ids
 
@@ -37,9 +38,7 @@ def register_long_horizon_envs() -> None:
 
 
 def _check_episode_steps(spec: EnvSpec, max_episode_steps: int | None) -> None:
-    if max_episode_steps is not None and (
-        isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1
-    ):
+    if max_episode_steps is not None and not is_int_at_least(max_episode_steps):
         raise ValueError(
             f"{spec.env_id}: max_episode_steps must be a positive integer or None (default "
             f"{spec.max_episode_steps}), got {max_episode_steps!r}"
@@ -97,7 +96,7 @@ def make_vector_env(
 
     Returns the vector env; seed it with `reset(seed=[...])` (one seed per copy) for reproducible episodes.
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    if not is_int_at_least(n):
         raise ValueError(
             f"make_vector_env({env_id!r}): n must be a positive integer (number of envs), got {n!r}"
         )

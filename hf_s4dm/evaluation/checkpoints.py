@@ -18,6 +18,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from ..checks import is_int_at_least
 from ..envs.specs import get_spec
 from .records import EVALUATE_FORMAT
 
@@ -100,9 +101,7 @@ def _trainer_state(path: Path) -> dict:
 
 def load_checkpoint(path: str | Path):
     """The model in `path`, loaded with `AutoModel.from_pretrained` (S4DM, DT or BC), ready for evaluation."""
-    from transformers import AutoModel
-
-    import hf_s4dm  # noqa: F401  (registers S4DM and BC with the Auto classes)
+    from transformers import AutoModel  # hf_s4dm, this package's parent, has registered S4DM and BC
 
     path = Path(path)
     if not _is_model_dir(path):
@@ -139,11 +138,9 @@ def evaluate_checkpoints(
     """
     from transformers import AutoConfig
 
-    import hf_s4dm  # noqa: F401
-
     from .rollout import evaluate
 
-    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or n_episodes < 1:
+    if not is_int_at_least(n_episodes):
         raise ValueError(f"--episodes must be a positive integer, got {n_episodes!r}")
     checkpoints = find_checkpoints(paths)
     plan = []

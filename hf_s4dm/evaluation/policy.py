@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..checks import is_int_at_least
 from ..envs.fetch import flatten_goal_observation
 from ..models.normalization import Normalization
 
@@ -65,7 +66,7 @@ def auto_context(config: Any, kind: str) -> str | int:
 def check_context(context: str | int, kind: str, where: str = "DecisionPolicy") -> None:
     if context == "recurrent" and kind == "dt":
         raise ValueError(f"{where}: the Decision Transformer has no recurrent mode; use context=K (e.g. 20)")
-    if context != "recurrent" and (isinstance(context, bool) or not isinstance(context, int) or context < 1):
+    if context != "recurrent" and not is_int_at_least(context):
         raise ValueError(f"{where}: context must be 'auto', 'recurrent' or a positive int K, got {context!r}")
 
 
@@ -156,9 +157,7 @@ class DecisionPolicy:
         """The policy of the checkpoint in `path_or_id` (a folder or a hub id). `state_mean`, `state_std`,
         `return_scale` and `context` go to the policy (see the class); every other keyword to
         `AutoModel.from_pretrained` (e.g. `trust_remote_code=True`, `revision=`)."""
-        from transformers import AutoModel
-
-        import hf_s4dm  # noqa: F401  (registers S4DM and BC with the Auto classes)
+        from transformers import AutoModel  # hf_s4dm, this package's parent, has registered S4DM and BC
 
         policy_kwargs = {k: kwargs.pop(k) for k in POLICY_KWARGS if k in kwargs}
         return cls(AutoModel.from_pretrained(path_or_id, **kwargs), target_return, **policy_kwargs)

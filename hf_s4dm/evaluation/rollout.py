@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ..checks import is_int_at_least
 from ..envs.make import make_env
 from ..envs.specs import get_spec, normalized_score, seed_normalized_score
 from .policy import DecisionPolicy, auto_context, check_context, model_kind
@@ -292,11 +293,9 @@ def evaluate(
             f"evaluate: model expects state_dim={config.state_dim}, act_dim={config.act_dim} but {spec.env_id} "
             f"has state_dim={spec.state_dim}, act_dim={spec.act_dim}"
         )
-    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or n_episodes < 1:
+    if not is_int_at_least(n_episodes):
         raise ValueError(f"evaluate: n_episodes must be a positive integer, got {n_episodes!r}")
-    if max_episode_steps is not None and (
-        isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1
-    ):
+    if max_episode_steps is not None and not is_int_at_least(max_episode_steps):
         raise ValueError(
             f"evaluate: max_episode_steps must be a positive integer or None (default {spec.max_episode_steps} "
             f"for {spec.env_id}), got {max_episode_steps!r}"

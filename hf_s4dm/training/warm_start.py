@@ -34,8 +34,6 @@ def load_warm_start_config(path: str | Path, model_type: str) -> PretrainedConfi
     Raises FileNotFoundError naming what is missing and ValueError on a corrupt config or another model type,
     before any data is read.
     """
-    import hf_s4dm  # noqa: F401  (registers S4DM and BC with the Auto classes)
-
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"--init_from {path}: no such folder; pass the output_dir of a finished run")
