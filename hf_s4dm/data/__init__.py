@@ -4,7 +4,7 @@ Data flows source → validated episode `datasets.Dataset` → `DecisionTrajecto
 The reference datasets (`build_reference_dataset`, hf_s4dm/data/reference.py) are rebuilt from real simulators.
 """
 
-from .collator import BATCH_KEYS, DecisionTrajectoryCollator, discounted_returns_to_go
+from .collator import BATCH_KEYS, DecisionTrajectoryCollator
 from .collect import collect, make_policy, make_recording_env, register_policy
 from .episodes import episode_features, episodes_fingerprint, episodes_to_dataset, get_metadata, set_metadata
 from .hub_source import HUB_COLUMNS, from_hub
@@ -14,6 +14,7 @@ from .minari_source import from_minari, open_minari
 from .reference import REFERENCE_DATASETS, ReferenceDataset, build_reference_dataset, reference_dataset_id
 from .segments import TrajectorySegments
 from .summary import DatasetSummary, summarize
+from .trajectories import TrajectoryDataset, discounted_returns_to_go
 from .validation import validate_episode, validate_episodes
 
 __all__ = [
@@ -23,6 +24,7 @@ __all__ = [
     "HUB_COLUMNS",
     "REFERENCE_DATASETS",
     "ReferenceDataset",
+    "TrajectoryDataset",
     "TrajectorySegments",
     "build_reference_dataset",
     "collect",
