@@ -48,7 +48,8 @@ FETCH = tuple(
     f"fetch{task}-{kind}" for task in ("reach", "push", "pickandplace", "slide") for kind in ("random", "90-10", "expert")
 )
 LR_DATASET = "hopper-medium"
-LR_GRID = (1e-4, 3e-4, 1e-3, 3e-3)
+# Extended upwards while a model's best was the grid's top (session 9: DT 1e-2, then 3e-2 for DT alone).
+LR_GRID = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2)
 DEFAULT_LR = {"s4dm": 1e-3, "dt": 1e-3, "bc": 1e-3}
 
 # Episodes per dataset: about 50k-120k steps each, the most this 2-core machine builds and trains on in a
@@ -144,12 +145,13 @@ def plan(args: argparse.Namespace, rows: list[dict]) -> list[dict]:
             for model in args.models:
                 grid = args.learning_rates or (LR_GRID if args.suite == "lr" else (lrs[model],))
                 for lr in grid:
+                    name = run_name(args.suite, dataset, model, seed, lr) + (f"-{args.variant}" if args.variant else "")
                     runs.append(
-                        dict(suite=args.suite, dataset=dataset, model=model, seed=seed, learning_rate=lr,
+                        dict(suite=f"{args.suite}-{args.variant}" if args.variant else args.suite, dataset=dataset, model=model, seed=seed, learning_rate=lr,
                              max_steps=steps, eval_every=every, eval_episodes=episodes, eval_horizon=horizon,
                              size=args.size or EPISODES[dataset], batch=args.batch_size,
                              extra=shlex.split(args.train_args or ""),
-                             name=run_name(args.suite, dataset, model, seed, lr))
+                             name=name)
                     )  # fmt: skip
     return runs
 
@@ -272,7 +274,7 @@ def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
         "env_id": config["env_id"], "dataset_id": dataset_id, "data": data, "targets": targets,
         "n_parameters": _n_parameters(out), "wall_s": round(wall, 1),
         "machine": f"{platform.node()} {os.cpu_count()} cpus", "argv": argv,
-        "evaluations": evaluations,
+        "extra": run["extra"], "evaluations": evaluations,
         "fresh_check": {"step": last_high["step"], "returns": fresh_returns,
                         "equal": [round(x, 6) for x in fresh_returns] == [round(x, 6) for x in in_process]},
     }  # fmt: skip
@@ -466,19 +468,34 @@ def lr_section(rows: list[dict]) -> list[str]:
     if not searched:
         return []
     chosen = learning_rates(rows)
+    grid = sorted({r["learning_rate"] for r in searched})
     lines = [
         f"## Learning-rate search ({LR_DATASET}, seed 0)",
         "",
         "Last-iteration return at the high target (10 episodes); each model's best goes to the sweep.",
         "",
-        "| Model | " + " | ".join(f"lr {lr:g}" for lr in LR_GRID) + " | chosen |",
-        "|---|" + "---|" * (len(LR_GRID) + 1),
+        "| Model | " + " | ".join(f"lr {lr:g}" for lr in grid) + " | chosen |",
+        "|---|" + "---|" * (len(grid) + 1),
     ]
     for m in MODELS:
         by_lr = {r["learning_rate"]: last_return(r) for r in searched if r["model"] == m}
         if by_lr:
-            cells = [f"{by_lr[lr]:.0f}" if lr in by_lr else "—" for lr in LR_GRID]
+            cells = [f"{by_lr[lr]:.0f}" if lr in by_lr else "—" for lr in grid]
             lines.append(f"| {m} | " + " | ".join(cells) + f" | {chosen[m]:g} |")
+    return lines + [""]
+
+
+def variants_section(rows: list[dict]) -> list[str]:
+    """Runs made with `--variant` (a suite's runs with other train.py arguments): one line each."""
+    variants = [r for r in rows if r["suite"] not in SUITES]
+    if not variants:
+        return []
+    lines = ["## Variants", "", "Runs with other `examples/train.py` arguments than their suite's (`--variant`); "
+             "they take no part in the tables above.", "",
+             "| run | arguments | lr | last return (high target) | wall s |", "|---|---|---:|---:|---:|"]  # fmt: skip
+    for r in variants:
+        extra = " ".join(r.get("extra") or []) or r.get("note", "")
+        lines.append(f"| {r['name']} | {extra} | {r['learning_rate']:g} | {last_return(r):.0f} | {r['wall_s']:.0f} |")
     return lines + [""]
 
 
@@ -534,7 +551,8 @@ def report(out: Path) -> Path:
         lines += [plan_md.read_text(encoding="utf-8").strip(), ""]
     lines += [f"{len(rows)} runs in `results.jsonl`; every cell below is recomputed from it by "
               "`python benchmarks/quality.py --report-only`.", ""]  # fmt: skip
-    for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out), checks_section(rows)):
+    for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out),
+                    variants_section(rows), checks_section(rows)):
         lines += section
     path = out / "README.md"
     path.write_text("\n".join(lines), encoding="utf-8")
@@ -555,6 +573,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--train-args", help="more examples/train.py arguments for every run (one string)")
+    p.add_argument("--variant", help="a tag for runs with other --train-args: they go to suite SUITE-TAG, out of "
+                   "the tables, and their names end in -TAG")
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--dry-run", action="store_true", help="list the runs still to do")
     p.add_argument("--report-only", action="store_true")

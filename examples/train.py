@@ -185,7 +185,9 @@ class OfflineRLTrainingArguments(TrainingArguments):
     output_dir: str | None = field(default="runs/s4dm-hopper")
     per_device_train_batch_size: int = field(default=64)
     per_device_eval_batch_size: int = field(default=64)
-    learning_rate: float = field(default=1e-3)
+    # 3e-3: the best last-iteration return of S4DM and of BC in the lr search on hopper-medium (1e-4 .. 1e-2,
+    # 2000 steps; results/quality/README.md, suite "lr"); DT's reference 1e-4 leaves every model below its data.
+    learning_rate: float = field(default=3e-3)
     weight_decay: float = field(default=1e-4)
     max_grad_norm: float = field(default=0.25)
     warmup_steps: float = field(default=0.1)  # a fraction of max_steps; DT reference: 10k of 100k steps

@@ -49,3 +49,13 @@ def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch):
     (out / "README.md").unlink()
     subprocess.run([*cmd[:2], "--report-only", "--out", str(out)], check=True, capture_output=True, text=True)
     assert (out / "README.md").read_text() == table
+
+
+def test_a_variant_runs_under_its_own_name(tmp_path, capsys):
+    """`--variant TAG` runs get names of their own, so a suite run of the same cell is not taken as done."""
+    sys_argv = ["--suite", "lr", "--models", "s4dm", "--learning-rates", "3e-3", "--variant", "whole-episode",
+                "--train-args", "--context_length 0", "--out", str(tmp_path), "--dry-run"]  # fmt: skip
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "quality.py"), *sys_argv],
+                          check=True, capture_output=True, text=True)  # fmt: skip
+    assert "hopper-medium-s4dm-lr0.003-s0-whole-episode" in proc.stdout
+    assert "hopper-medium-s4dm-lr0.003-s0 " not in proc.stdout
