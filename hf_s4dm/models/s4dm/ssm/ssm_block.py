@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .ssm_layer import S4Layer
 
-_SQRT1_2 = 1 / math.sqrt(2)
 ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh, "identity": nn.Identity}
 
 
@@ -84,7 +80,8 @@ class S4Block(nn.Module):
         """One token x (B, H), or a run of consecutive tokens (B, c, H) -> (y of the same shape, new state);
         equals `forward` position by position in eval mode. The position-wise work of a run is done at once.
 
-        Inference only (no autograd), and without dropout: call `eval()` first so that `forward` agrees.
+        Inference only (no autograd), and without dropout: call `eval()` first so that `forward` agrees. The
+        obvious step, sharing `forward`'s tail: the fast one is the model's compiled `recurrent_step`.
         """
         single = x.dim() == 2
         if x.dim() not in (2, 3) or x.shape[-1] != self.d_model:
@@ -95,17 +92,5 @@ class S4Block(nn.Module):
         z = self.norm(x) if self.prenorm else x  # (B, [c,] H)
         y, state = self.layer.step(z, state)  # (B, [c,] H)
         y = y[:, None] if single else y  # (B, c, H)
-        out = self._step_tail(y, x[:, None] if single else x)  # (B, c, H)
+        out = self._after_ssm(y, x[:, None] if single else x)  # (B, c, H), the tail `forward` runs
         return (out[:, 0] if single else out), state
-
-    def _step_tail(self, y: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
-        """`_after_ssm` in eval mode with fewer kernel launches: y, residual (B, c, H) -> (B, c, H)."""
-        if isinstance(self.activation, nn.GELU) and self.activation.approximate == "none":
-            y = torch.addcmul(y, y, torch.erf(y * _SQRT1_2)).mul_(0.5)  # GELU(y) = y (1 + erf(y / √2)) / 2
-        else:
-            y = self.activation(y)
-        a, gate = F.linear(y, self.output_linear.weight, self.output_linear.bias).chunk(
-            2, dim=-1
-        )  # (B, c, H) x2
-        y = torch.addcmul(residual, a, torch.sigmoid(gate))  # GLU plus the residual  (B, c, H)
-        return y if self.prenorm else self.norm(y)
