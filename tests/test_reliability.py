@@ -28,9 +28,14 @@ from safetensors.torch import load_file
 import hf_s4dm
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
 from hf_s4dm.data import collect, from_minari, load_episodes, make_policy
-from hf_s4dm.evaluation import EvaluationFaulted, FaultTolerantEnv, evaluate
-from hf_s4dm.evaluation_cli import evaluate_checkpoints, load_checkpoint
-from hf_s4dm.run_folder import LOCK_FILE
+from hf_s4dm.evaluation import (
+    EvaluationFaulted,
+    FaultTolerantEnv,
+    evaluate,
+    evaluate_checkpoints,
+    load_checkpoint,
+)
+from hf_s4dm.training.run_folder import LOCK_FILE
 
 # ------------------------------------------------------------------ the model: clear errors, float64 step
 
@@ -264,7 +269,7 @@ def test_concurrent_data_builds_wait_for_one_another_and_reuse_the_dataset(tmp_p
 def _hopper_model() -> S4DecisionModel:
     torch.manual_seed(0)
     cfg = S4DecisionConfig(state_dim=11, act_dim=3, hidden_size=16, n_layer=1, d_state=8, max_ep_len=1000,
-                           max_length=20, env_id="Hopper-v5")  # fmt: skip
+                           max_length=20, env_id="Hopper-v5", state_mean=[0.0] * 11, state_std=[1.0] * 11)  # fmt: skip
     return S4DecisionModel(cfg).eval()
 
 
@@ -359,11 +364,8 @@ TRAIN = ROOT / "examples" / "train.py"
 
 
 def _train_main():
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        from train import main
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
+    from hf_s4dm.training.train import main
+
     return main
 
 
