@@ -109,6 +109,18 @@ def test_resume_continues_exactly(minari_dir, tmp_path):
     assert not all(torch.equal(a[k], c[k]) for k in a)  # the last N steps did change the parameters
 
 
+def test_evaluations_do_not_change_what_is_trained(minari_dir, tmp_path):
+    """The same seed gives the same weights whether the run is evaluated (held-out loss and rollouts at step 4)
+    or not: an evaluation does not move the random stream that dropout draws from afterwards."""
+    quiet = ["--save_strategy", "no", "--dropout", "0.2", "--validation_episodes", "0.2"]
+    main(base_args(tmp_path / "a", "s4dm", 8) + quiet + ["--eval_strategy", "no"])
+    main(base_args(tmp_path / "b", "s4dm", 8) + quiet + ["--eval_steps", "4"])
+    assert [r["step"] for r in jsonl(tmp_path / "b" / "log.jsonl") if "eval_loss" in r][:1] == [4]
+    a = load_file(tmp_path / "a" / "model.safetensors")
+    b = load_file(tmp_path / "b" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 

@@ -200,6 +200,17 @@ class DecisionTrainer(Trainer):
     def evaluate(
         self, eval_dataset=None, ignore_keys=None, metric_key_prefix: str = "eval"
     ) -> dict[str, float]:
+        """The held-out loss (if there is a held-out set) and the rollouts at every target.
+
+        An evaluation leaves the training's random stream where it found it: building the held-out DataLoader
+        draws a base seed from torch's global generator, and dropout after the evaluation would otherwise
+        differ with `eval_steps`. So the same seed trains the same weights however often it is evaluated.
+        """
+        devices = [torch.cuda.current_device()] if torch.cuda.is_available() and torch.cuda.is_initialized() else []
+        with torch.random.fork_rng(devices=devices):
+            return self._held_out_and_rollouts(eval_dataset, ignore_keys, metric_key_prefix)
+
+    def _held_out_and_rollouts(self, eval_dataset, ignore_keys, metric_key_prefix: str) -> dict[str, float]:
         metrics: dict[str, float] = {}
         held_out = eval_dataset is not None or self.eval_dataset is not None
         if held_out:
