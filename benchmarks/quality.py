@@ -239,7 +239,7 @@ def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
     dataset_id, data = ensure_dataset(run["dataset"], run["size"])
     argv = train_argv(run, dataset_id, out)
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
-    start = time.perf_counter()
+    code, start = _code_version(), time.perf_counter()
     with open(out / "train.log", "w") as log:
         proc = subprocess.run([sys.executable, str(TRAIN), *argv], stdout=log, stderr=subprocess.STDOUT, env=env,
                               cwd=ROOT)  # fmt: skip
@@ -272,7 +272,7 @@ def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
                                "eval_every", "eval_episodes", "eval_horizon", "batch")},
         "env_id": config["env_id"], "dataset_id": dataset_id, "data": data, "targets": targets,
         "n_parameters": _n_parameters(out), "wall_s": round(wall, 1),
-        "machine": f"{platform.node()} {os.cpu_count()} cpus", "argv": argv,
+        "machine": f"{platform.node()} {os.cpu_count()} cpus", "argv": argv, "code": code,
         "extra": run["extra"], "evaluations": evaluations,
         "fresh_check": {"step": last_high["step"], "returns": fresh_returns,
                         "equal": [round(x, 6) for x in fresh_returns] == [round(x, 6) for x in in_process]},
@@ -283,6 +283,18 @@ def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
     print(f"done {run['name']}: last return {last_return(row):.1f} in {wall:.0f} s, fresh-process check "
           f"{'equal' if row['fresh_check']['equal'] else 'DIFFERS'}", flush=True)  # fmt: skip
     return row
+
+
+def _code_version() -> str:
+    """The commit the run's code came from, with "+dirty" when hf_s4dm/, examples/ or benchmarks/ had changes."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
+                              check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "hf_s4dm", "examples", "benchmarks"],
+                               capture_output=True, text=True, cwd=ROOT, check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+    return head + ("+dirty" if dirty else "")
 
 
 def _n_parameters(run_dir: Path) -> int:
