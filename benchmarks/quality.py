@@ -228,14 +228,29 @@ def _running_elsewhere(run_dir: Path) -> bool:
     return pid != os.getpid()
 
 
+def _claim(run: dict, results: Path, out: Path) -> str | None:
+    """Take the run for this process, or say why not. Under a file lock, so two sweeps into the same results
+    never both take a run: the rows are read again (another sweep may have finished the run since this one
+    planned), then the live claim (`sweep.pid` of a running process) is checked and written."""
+    from filelock import FileLock
+
+    with FileLock(f"{results}.lock"):
+        if run["name"] in {r["name"] for r in read_rows(results)}:
+            return "its row has landed since this sweep planned"
+        if _running_elsewhere(out):
+            return "another sweep runs it"
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.pid").write_text(str(os.getpid()))
+    return None
+
+
 def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
     """Train, read the in-training evaluations, re-evaluate the final checkpoint in a fresh process; one row."""
     out = runs_dir / run["name"]
-    if _running_elsewhere(out):
-        print(f"skip {run['name']}: another sweep runs it", flush=True)
+    why = _claim(run, results, out)
+    if why:
+        print(f"skip {run['name']}: {why}", flush=True)
         return None
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sweep.pid").write_text(str(os.getpid()))
     dataset_id, data = ensure_dataset(run["dataset"], run["size"])
     argv = train_argv(run, dataset_id, out)
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
@@ -277,7 +292,9 @@ def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
         "fresh_check": {"step": last_high["step"], "returns": fresh_returns,
                         "equal": [round(x, 6) for x in fresh_returns] == [round(x, 6) for x in in_process]},
     }  # fmt: skip
-    with _write_lock, open(results, "a", encoding="utf-8") as f:
+    from filelock import FileLock
+
+    with _write_lock, FileLock(f"{results}.lock"), open(results, "a", encoding="utf-8") as f:
         f.write(json.dumps(row) + "\n")
     (out / "sweep.pid").unlink(missing_ok=True)
     print(f"done {run['name']}: last return {last_return(row):.1f} in {wall:.0f} s, fresh-process check "

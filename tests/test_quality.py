@@ -4,6 +4,7 @@ in-training evaluations agree with a fresh process, and a second invocation resu
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -59,3 +60,20 @@ def test_a_variant_runs_under_its_own_name(tmp_path, capsys):
                           check=True, capture_output=True, text=True)  # fmt: skip
     assert "hopper-medium-s4dm-lr0.003-s0-whole-episode" in proc.stdout
     assert "hopper-medium-s4dm-lr0.003-s0 " not in proc.stdout
+
+
+def test_a_run_is_taken_by_one_sweep_only(tmp_path):
+    """A sweep takes a run only if no row for it has landed (a second sweep may have finished it since the first
+    planned) and no live process holds it; taking it writes this process's claim."""
+    from benchmarks.quality import _claim
+
+    results = tmp_path / "results.jsonl"
+    results.write_text(json.dumps({"name": "done-run"}) + "\n")
+    assert "row has landed" in _claim({"name": "done-run"}, results, tmp_path / "runs" / "done-run")
+    held = tmp_path / "runs" / "held-run"
+    held.mkdir(parents=True)
+    (held / "sweep.pid").write_text(str(os.getppid()))  # a live process that is not this one
+    assert "another sweep" in _claim({"name": "held-run"}, results, held)
+    free = tmp_path / "runs" / "free-run"
+    assert _claim({"name": "free-run"}, results, free) is None
+    assert (free / "sweep.pid").read_text() == str(os.getpid())
