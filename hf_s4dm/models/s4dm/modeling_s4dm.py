@@ -42,7 +42,7 @@ class S4DecisionOutput(ModelOutput):
 @dataclass
 class S4DecisionCache:
     """What `S4DecisionModel.step` carries from one call to the next, for one rollout: every block's SSM state
-    (layer_states (n_layer, 2, H/bl, B, N/2, bl) float64: the re and im planes of the modes, see
+    (layer_states (n_layer, 2, H/bl, B, N/2, bl) in the model's dtype: the re and im planes of the modes, see
     ssm/ssm_step_real.py), the previous call's timesteps and time embedding (the action token of step t-1
     carries step t-1's time), the weights the rollout acts with (read once, at its start) and the function that
     runs the step (compiled for this batch size, device and dtype, or eager)."""
@@ -348,7 +348,7 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         H, N = self.hidden_size, self.config.d_state
         zero = weights.head_w.new_zeros(())
         return S4DecisionCache(
-            layer_states=torch.stack([zero_state(batch_size, H, N, device) for _ in self.blocks]),
+            layer_states=torch.stack([zero_state(batch_size, H, N, device, zero.dtype) for _ in self.blocks]),
             prev_time=zero.new_zeros(batch_size, H),
             weights=weights,
             keep=(zero, zero + 1),
@@ -375,7 +375,7 @@ class _StepWeights(NamedTuple):
     embed_b: torch.Tensor  # (3H,)
     time: torch.Tensor  # (max_ep_len, H) the timestep embedding (the parameter itself)
     embed_ln: torch.Tensor | None  # (2, H) embed_ln's weight and bias, None without it
-    ssm: tuple[RealRun, ...]  # each S4 layer over this step's tokens, in closed form (ssm_step_real), float64
+    ssm: tuple[RealRun, ...]  # each S4 layer over this step's tokens, in closed form (ssm_step_real)
     norm: torch.Tensor  # (n_layer, 2, H) each block's layer norm weight and bias
     out_w: torch.Tensor  # (n_layer, 2H, H) each block's output_linear, before the GLU
     out_b: torch.Tensor  # (n_layer, 2H)
@@ -395,7 +395,8 @@ class _StepWeights(NamedTuple):
             return torch.stack([m.weight, m.bias]) if isinstance(m, nn.LayerNorm) else None
 
         c, last = cfg.tokens_per_step, len(blocks) - 1
-        ssm = tuple(blk.layer.real_run(c, last_only=i == last) for i, blk in enumerate(blocks))
+        dtype = model.embed_state.weight.dtype
+        ssm = tuple(blk.layer.real_run(c, last_only=i == last, dtype=dtype) for i, blk in enumerate(blocks))
         head = model.predict_action[0]
         return cls(
             embed_w=torch.block_diag(*(m.weight for m in parts)),

@@ -130,9 +130,9 @@ class S4Layer(nn.Module):
         return run_closed_form(cf, u, state)
 
     @torch.no_grad()
-    def real_run(self, c: int, last_only: bool = False) -> RealRun:
+    def real_run(self, c: int, last_only: bool = False, dtype: torch.dtype = torch.float32) -> RealRun:
         """The closed form of a run of `c` tokens (only the last one's output with `last_only`) in the real
-        layout of the compiled step (ssm_step_real), checked against the parameters as they are now (rebuilt if
-        they changed): call it at a rollout's start."""
+        layout of the compiled step (ssm_step_real), rounded to `dtype`, checked against the parameters as they are
+        now (rebuilt if they changed): call it at a rollout's start."""
         self.kernel.setup_step(force=True)
-        return real_run(build_closed_form(self.kernel.transition(self.D), c, last_only))
+        return real_run(build_closed_form(self.kernel.transition(self.D), c, last_only), dtype)

@@ -17,9 +17,15 @@ intermediate states.
 
 Layout: the H channels are split into blocks of `block` (16 where H allows), block-major, and a block's
 channels are the last dimension: (H/bl, B, M, bl). Sums over the modes are vector additions across rows, not a
-horizontal reduction per channel, and a block's precomputed matrices stay in cache across the batch. Float64
-throughout, as the complex128 closed form: a float32 d^c drifts in phase over long episodes and breaks the 1e-4
-forward/step contract at 8192 tokens.
+horizontal reduction per channel, and a block's precomputed matrices stay in cache across the batch.
+
+Precision: the closed form is built in complex128 / float64 (ssm_step_closed_form) and rounded once, to the
+step's dtype: float32 for a float32 model. The state then accumulates in float32. Measured against the FFT
+convolution over 8193 tokens (hidden 128, N = 64, unit-variance inputs, outputs of std 1.3): dplr 4.8e-5 in
+float32 against 4.7e-5 in float64 (the convolution's own error dominates), diag 9e-6 against 3e-6, for runs
+of 1 and 3 tokens; the 1e-4 contract holds with room. Float32 halves what a step reads and writes and doubles
+the lanes of each vector op, and keeps every kernel in one dtype (mixed float32 / float64 code ran 1.3-1.6x
+slower than float64 alone).
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ from .ssm_step_closed_form import ClosedForm
 
 
 def channel_block(d_model: int) -> int:
-    """Channels per block: 16 (two AVX-512 float64 vectors) where d_model allows, else the largest power of two
+    """Channels per block: 16 (two AVX2 float32 vectors, one AVX-512) where d_model allows, else the largest power of two
     that divides it."""
     return next(b for b in (16, 8, 4, 2, 1) if d_model % b == 0)
 
@@ -45,18 +51,17 @@ def _blocked(z: torch.Tensor) -> torch.Tensor:
 
 
 class RealRun(NamedTuple):
-    """A run of c tokens through one layer, float64 (r = low-rank terms of Ā^c): planes (2r + 1 + c_out + c, 2,
-    H/bl, M, bl) = [V, d^c, U, R, B] as (re, im) planes: Ā^c = d^c + U Vᵀ, the readouts R and the input
-    vectors B; T (c_out, c, H) the direct taps <c, Ā^(j-k) b> with D on the diagonal. (Readouts and inputs in
-    float32 would halve what a step reads, but Inductor's code for the mixed dtypes ran 1.5x slower at
-    batch 16.)"""
+    """A run of c tokens through one layer, in the step's dtype (r = low-rank terms of Ā^c): planes
+    (2r + 1 + c_out + c, 2, H/bl, M, bl) = [V, d^c, U, R, B] as (re, im) planes: Ā^c = d^c + U Vᵀ, the readouts
+    R and the input vectors B; T (c_out, c, H) the direct taps <c, Ā^(j-k) b> with D on the diagonal."""
 
     planes: torch.Tensor
     T: torch.Tensor
 
 
-def real_run(cf: ClosedForm) -> RealRun:
-    """`cf` (interleaved real views, channel-major matmuls) in the planes layout of `run`."""
+def real_run(cf: ClosedForm, dtype: torch.dtype = torch.float32) -> RealRun:
+    """`cf` (interleaved real views, channel-major matmuls, float64) in the planes layout of `run`, rounded once
+    to `dtype` (the model's: float32, or float64 for a float64 model)."""
     H, rows, _ = cf.M1.shape
     M, r, c_out = cf.dc.shape[-1], cf.rank, cf.c_out
     c = rows - 2 * M
@@ -67,20 +72,26 @@ def real_run(cf: ClosedForm) -> RealRun:
     W = cf.M2.reshape(H, r + c, M, 2).permute(1, 3, 0, 2)  # (r + c, 2, H, M)
     T = cf.M1[:, 2 * M :, :c_out].permute(2, 1, 0)  # (c_out, c, H)
     planes = torch.cat([sums[c_out:], d, W[:r], sums[:c_out], W[r:]])  # V, d^c, U, R, B
-    return RealRun(planes=_blocked(planes), T=T.contiguous())
+    return RealRun(planes=_blocked(planes).to(dtype), T=T.to(dtype).contiguous())
 
 
-def zero_state(batch_size: int, d_model: int, d_state: int, device: torch.device | str | None = None):
-    """Zero recurrent state (2, H/bl, B, N/2, bl) float64: the re and im planes of one mode of each conjugate
-    pair, in `channel_block(d_model)` channel blocks."""
+def zero_state(
+    batch_size: int,
+    d_model: int,
+    d_state: int,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """Zero recurrent state (2, H/bl, B, N/2, bl) in `dtype` (the step's, as its `RealRun`): the re and im
+    planes of one mode of each conjugate pair, in `channel_block(d_model)` channel blocks."""
     block = channel_block(d_model)
     shape = (2, d_model // block, batch_size, d_state // 2, block)
-    return torch.zeros(shape, dtype=torch.float64, device=device)
+    return torch.zeros(shape, dtype=dtype, device=device)
 
 
 def run(r: RealRun, u: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """A run of tokens u (B, c, H) from state x (2, H/bl, B, M, bl) -> (y (B, c_out, H) in u's dtype, the
-    state after the run)."""
+    """A run of tokens u (B, c, H) from state x (2, H/bl, B, M, bl), both in `r`'s dtype -> (y (B, c_out, H),
+    the state after the run)."""
     c_out, c, _ = r.T.shape
     rank = (r.planes.shape[0] - 1 - c_out - c) // 2
     planes = r.planes[:, :, :, None]  # (..., 2, H/bl, 1, M, bl): broadcast over the batch
@@ -88,7 +99,7 @@ def run(r: RealRun, u: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, tor
     R, Bk = planes[2 * rank + 1 : 2 * rank + 1 + c_out], planes[2 * rank + 1 + c_out :]
     _, n_blocks, B, _, block = x.shape
     xr, xi = x[0], x[1]  # (H/bl, B, M, bl)
-    uu = u.to(torch.float64).reshape(B, c, n_blocks, 1, block).permute(1, 2, 0, 3, 4)  # (c, H/bl, B, 1, bl)
+    uu = u.reshape(B, c, n_blocks, 1, block).permute(1, 2, 0, 3, 4)  # (c, H/bl, B, 1, bl)
 
     def inner(v: torch.Tensor) -> torch.Tensor:  # <v, x_0> for a functional v (2, H/bl, 1, M, bl)
         return (xr * v[0] + xi * v[1]).sum(2, keepdim=True)  # (H/bl, B, 1, bl)
@@ -103,4 +114,4 @@ def run(r: RealRun, u: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, tor
     T = r.T.reshape(c_out, c, n_blocks, 1, 1, block)
     ys = [inner(R[j]) + sum(T[j, k] * uu[k] for k in range(c)) for j in range(c_out)]  # (H/bl, B, 1, bl) each
     y = torch.stack(ys).reshape(c_out, n_blocks, B, block).permute(2, 0, 1, 3).reshape(B, c_out, -1)
-    return y.to(u.dtype), torch.stack([new_r, new_i])
+    return y, torch.stack([new_r, new_i])
