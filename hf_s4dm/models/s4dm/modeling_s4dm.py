@@ -244,8 +244,9 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         )
 
     def _check_dtypes_and_timesteps(self, where: str, floats: dict, timesteps: torch.Tensor) -> None:
-        """The weights' precision, the inputs' dtype against it, and timesteps in [0, max_ep_len)."""
-        dtype = self.dtype
+        """The weights' precision, the inputs' dtype against it, and timesteps in [0, max_ep_len). Cheap: `step`
+        runs it every environment step (module attributes, not `self.dtype` or the config's lookups)."""
+        dtype = self.embed_state.weight.dtype
         if dtype not in (torch.float32, torch.float64):
             # The S4 kernel is built in complex arithmetic that half precisions lack, and the recurrent state
             # needs its digits over long episodes; torch.autocast keeps the weights in float32 and works.
@@ -264,9 +265,9 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
             raise ValueError(
                 f"S4DecisionModel.{where}: timesteps must be integers (torch.long), got {timesteps.dtype}"
             )
-        bound = self.config.max_ep_len
-        if ((timesteps < 0) | (timesteps >= bound)).any():  # one check, one device sync
-            lo, hi = int(timesteps.min()), int(timesteps.max())
+        bound = self.embed_timestep.num_embeddings  # config.max_ep_len
+        lo, hi = torch.stack(torch.aminmax(timesteps)).tolist()  # one pass, one device sync
+        if lo < 0 or hi >= bound:
             raise ValueError(
                 f"S4DecisionModel.{where}: timesteps must lie in [0, max_ep_len={bound}), got values in [{lo}, "
                 f"{hi}]; the timestep embedding has max_ep_len rows. Clip them (as the evaluator does at "
@@ -291,11 +292,9 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         Returns `(action_preds (B, act_dim), cache)`; over an episode these equal `forward(...).action_preds[:, t]`
         on the whole prefix. Call in eval mode (dropout off).
         """
-        cfg = self.config
-        if states.dim() != 2 or states.shape[-1] != cfg.state_dim:
-            raise ValueError(
-                f"step: states must be (B, state_dim={cfg.state_dim}), got {tuple(states.shape)}"
-            )
+        state_dim, act_dim = self.embed_state.in_features, self.embed_action.in_features  # the config's
+        if states.dim() != 2 or states.shape[-1] != state_dim:
+            raise ValueError(f"step: states must be (B, state_dim={state_dim}), got {tuple(states.shape)}")
         B = states.shape[0]
         if tuple(returns_to_go.shape) != (B, 1) or tuple(timesteps.shape) != (B,):
             raise ValueError(
@@ -321,14 +320,14 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
             raise ValueError(
                 "step: prev_actions (the action taken at the previous step) is required after step 0"
             )
-        elif tuple(prev_actions.shape) != (B, cfg.act_dim):
+        elif tuple(prev_actions.shape) != (B, act_dim):
             raise ValueError(
-                f"step: prev_actions must be (B, act_dim={cfg.act_dim}), got {tuple(prev_actions.shape)}"
+                f"step: prev_actions must be (B, act_dim={act_dim}), got {tuple(prev_actions.shape)}"
             )
 
         first = cache.prev_timesteps is None
         if first:  # no a_{-1} yet: a zero placeholder, which `keep` = 0 takes out of the sums and the SSMs
-            prev_actions = states.new_zeros(B, cfg.act_dim)
+            prev_actions = states.new_zeros(B, act_dim)
         w = cache.weights
         # contiguous inputs: a compiled graph is specialised on strides too (a view of a batch would recompile it)
         args = (prev_actions.contiguous(), returns_to_go.contiguous(), states.contiguous(),
