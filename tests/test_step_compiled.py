@@ -18,7 +18,7 @@ from torch._dynamo.utils import counters
 
 import hf_s4dm.models.s4dm.modeling_s4dm as modeling
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
-from hf_s4dm.models.s4dm.ssm.ssm_compile import ENV_VAR, CompiledFunction, _why_eager
+from hf_s4dm.models.s4dm.ssm.ssm_compile import AOTI_ENV_VAR, ENV_VAR, CompiledFunction, _why_eager
 
 MODES = [("dplr", "legs"), ("diag", "lin")]
 # Hopper-v5's sizes; one timestep table for every test (its shape is part of the graph's signature)
@@ -123,16 +123,38 @@ def test_compiled_step_equals_forward_at_8192_tokens(compile_on, mode, init, lay
 
 @needs_compiler
 def test_compiles_once_per_batch_size_and_never_as_t_grows(compile_on):
+    """One graph per batch size (an AOTInductor package on the CPU, built or loaded from disk), none as t grows,
+    and no Dynamo graph on the way (the package is called without it)."""
     model = model_for("diag", "lin", "fused")
     batch = random_batch(3, 60)
     rollout(model, {k: v[:1, :5] for k, v in batch.items()})  # the batch-1 graph exists (here or before)
-    graphs = counters["stats"]["unique_graphs"]
+    builds, graphs = modeling._STEP.builds, counters["stats"]["unique_graphs"]
     rollout(model, {k: v[:1] for k, v in batch.items()})  # a new rollout, t = 0..59
-    assert counters["stats"]["unique_graphs"] == graphs
+    assert modeling._STEP.builds == builds
     rollout(model, batch)  # batch size 3: one new graph, for all 60 steps
-    assert counters["stats"]["unique_graphs"] == graphs + 1
+    assert modeling._STEP.builds == builds + 1
     rollout(model, batch)
-    assert counters["stats"]["unique_graphs"] == graphs + 1
+    assert modeling._STEP.builds == builds + 1
+    assert counters["stats"]["unique_graphs"] == graphs
+
+
+@needs_compiler
+def test_the_torch_compile_route_acts_like_the_package(monkeypatch):
+    """HF_S4DM_AOTI=0 compiles the step with torch.compile instead: the same actions within 1e-5, and one Dynamo
+    graph per batch size that t never adds to."""
+    model = model_for("dplr", "legs", "interleaved")
+    batch = random_batch(2, 40)
+    monkeypatch.setenv(ENV_VAR, "1")
+    package = rollout(model, batch)
+    monkeypatch.setenv(AOTI_ENV_VAR, "0")
+    monkeypatch.setattr(modeling._STEP, "_by_signature", {})
+    graphs = counters["stats"]["unique_graphs"]
+    dynamo = rollout(model, batch)
+    assert counters["stats"]["unique_graphs"] - graphs <= 1  # compiled here, or reused from Dynamo's cache
+    assert (package - dynamo).abs().max().item() <= 1e-5
+    after = counters["stats"]["unique_graphs"]
+    rollout(model, batch)  # a new rollout through the same Dynamo graph
+    assert counters["stats"]["unique_graphs"] == after
 
 
 @needs_compiler
