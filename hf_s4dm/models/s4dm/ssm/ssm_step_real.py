@@ -21,11 +21,14 @@ horizontal reduction per channel, and a block's precomputed matrices stay in cac
 
 Precision: the closed form is built in complex128 / float64 (ssm_step_closed_form) and rounded once, to the
 step's dtype: float32 for a float32 model. The state then accumulates in float32. Measured against the FFT
-convolution over 8193 tokens (hidden 128, N = 64, unit-variance inputs, outputs of std 1.3): dplr 4.8e-5 in
-float32 against 4.7e-5 in float64 (the convolution's own error dominates), diag 9e-6 against 3e-6, for runs
-of 1 and 3 tokens; the 1e-4 contract holds with room. Float32 halves what a step reads and writes and doubles
-the lanes of each vector op, and keeps every kernel in one dtype (mixed float32 / float64 code ran 1.3-1.6x
-slower than float64 alone).
+convolution over 8193 tokens (`python benchmarks/step_precision.py`: hidden 128, N = 64, unit-variance inputs,
+outputs of std 1.3), the errors are:
+- dplr: 4.8e-5 in float32 against 4.7e-5 in float64 (the convolution's own error dominates);
+- diag: 2.4e-5 (runs of 1 token) and 9e-6 (3 tokens) against 3.5e-6.
+
+The 1e-4 contract holds with room. Float32 halves what a step reads and writes and doubles the lanes of each
+vector op, and it keeps every kernel in one dtype. Mixed float32 / float64 code ran 1.3-1.6x slower than float64
+alone.
 """
 
 from __future__ import annotations
