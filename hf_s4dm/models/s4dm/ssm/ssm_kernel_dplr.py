@@ -124,7 +124,7 @@ class S4DPLRKernel(nn.Module):
 
     @torch.no_grad()
     def setup_step(self, force: bool = False) -> None:
-        """Discretise once for `step`: the bilinear step as diagonal plus rank 2, and the true C (complex128).
+        """Discretise once for `step`: the bilinear step as diagonal plus rank 1, and the true C (complex128).
 
         Does nothing when the parameter signature is unchanged since the last call; with `force` (every rollout's
         start, see ssm_step_cache) only when the parameters' values are unchanged too.
@@ -146,13 +146,14 @@ class S4DPLRKernel(nn.Module):
         DPcoef = Dg * P * coef[:, None]  # (H, N/2)
         z = Dg * dt_ * B  # (H, N/2)
         dB = z - DPcoef * 2 * (P.conj() * z).sum(-1).real[:, None]  # (H, N/2) (I - Δ/2 A)^-1 Δ B
-        # In the real view: x' = (I - DPcoef fᵀ)(DgE x - DghalfP fᵀx) with f = 2P (fᵀx = <2P, x> = P* x over
-        # both halves of each conjugate pair), i.e. Ā = DgE + U Vᵀ with U = [a - <f, a> DPcoef, -DPcoef],
-        # V = [f, conj(DgE) f], a = -DghalfP (the closed form of ssm_step_closed_form takes it from there).
-        d, f, a = Dg * E, 2 * P, -(Dg * dt_ / 2 * P)  # (H, N/2) each
-        fa = (f.conj() * a).sum(-1).real[:, None]  # (H, 1) <f, a>
-        U = torch.stack([a - fa * DPcoef, -DPcoef], dim=1)  # (H, 2, N/2)
-        V = torch.stack([f, d.conj() * f], dim=1)  # (H, 2, N/2)
+        # The bilinear step is rank 1 off its diagonal: (I + Δ/2 A) = 2I - (I - Δ/2 A), so
+        # Ā = (I - Δ/2 A)^-1 (I + Δ/2 A) = 2 (I - Δ/2 A)^-1 - I = (2 G^-1 - I) - 2 DPcoef P* G^-1.
+        # In the real view (f = 2P, fᵀx = <f, x> = P* x over both halves of each conjugate pair):
+        # Ā = d + U Vᵀ with d = 2 G^-1 - 1 = G^-1 E, U = -2 DPcoef, V = conj(G^-1) f. One low-rank term per
+        # token, so a run of c tokens (ssm_step_closed_form) carries rank c, not 2c.
+        d = Dg * E  # (H, N/2)
+        U = (-2 * DPcoef)[:, None]  # (H, 1, N/2)
+        V = (Dg.conj() * 2 * P)[:, None]  # (H, 1, N/2)
         # y = 2 Re(C x) = <2 conj(C), x>. Everything stays complex128: long episodes do not drift.
         self._step.store(self, d=d, U=U, V=V, b=dB, c=2 * C.conj().resolve_conj())
 

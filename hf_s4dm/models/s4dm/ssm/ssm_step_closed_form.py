@@ -5,7 +5,7 @@ transition that is a diagonal plus a low-rank map in the real view of x:
 
     x_t = Ā x_{t-1} + b u_t,   Ā x = d ⊙ x + Σ_i U_i <V_i, x>,   y_t = <c, x_t> + D u_t,
 
-with <v, x> = Re Σ conj(v) x, the dot product of the real views (S4D: rank 0; S4 dplr: rank 2, from the
+with <v, x> = Re Σ conj(v) x, the dot product of the real views (S4D: rank 0; S4 dplr: rank 1, from the
 bilinear step's Woodbury inverse). Over c consecutive tokens
 
     y_j = <(Āᵀ)^(j+1) c, x_0> + Σ_(k<=j) <c, Ā^(j-k) b> u_k + D u_j,
