@@ -3,10 +3,11 @@ number of pure simulator steps with random actions.
 
     python benchmarks/eval_overhead.py [--episodes 10] [--checkpoint DIR] [--hidden-size 128 --n-layer 3]
 
-The evaluation runs `hf_s4dm.evaluation.evaluate` (one SyncVectorEnv of `--episodes` copies, one batched model
-call per step). The baselines step Hopper-v5 with uniformly random actions, with no model: (a) one env for as
-many steps as the evaluation's episodes took in total, (b) the same SyncVectorEnv for as many vector steps as
-the evaluation made (finished copies keep stepping until the last episode ends, as in the evaluation).
+The evaluation runs `hf_s4dm.evaluation.evaluate` (`--episodes` copies, one batched model call per step, each
+copy stepped only while its episode lasts). The baselines step Hopper-v5 with uniformly random actions, with no
+model: (a) one env for as many steps as the evaluation's episodes took in total (the target's reference), (b) a
+SyncVectorEnv of as many copies for as many vector steps as the longest episode: every copy steps every time,
+as the evaluator did up to session 11 (a finished copy auto-resets and plays on, unread).
 Without `--checkpoint` the model is an untrained DT-sized S4DM, whose episodes end early (the hopper falls).
 Each side runs `--repeats` times in interleaved rounds and the minimum is shown; a last row times the model's
 `step` calls alone (same batch, same number of calls) to show its share of the evaluation.

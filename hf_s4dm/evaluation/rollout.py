@@ -1,10 +1,13 @@
 """Return-conditioned rollouts of S4DM, the stock Decision Transformer and BC in real simulators.
 
-Many episodes run at once in a `gymnasium.vector.SyncVectorEnv`, with one batched model call per environment
-step. Episode i is seeded `seed + i`. The target return is reduced by each reward (ρ' = ρ − r, seed 000).
-S4DM (and BC) can act through their recurrent `step` over the whole episode (`context="recurrent"`); any model
-can act over a sliding window of its last K steps (`context=K`), which is how the Decision Transformer acts. By
-default each model acts with the context it was trained with (`auto_context`).
+Many episodes run at once, with one batched model call per environment step. The copies are stepped
+in-process, and only while their episode lasts: a `gymnasium.vector.SyncVectorEnv` steps every copy at every
+step, so with episodes of mixed lengths (Hopper: 200-1000 steps) it spent about a third of its simulator steps
+on new, auto-reset episodes that no one reads (`benchmarks/eval_overhead.py`). Episode i is seeded `seed + i`.
+The target return is reduced by each reward (ρ' = ρ − r, seed 000). S4DM (and BC) can act through their
+recurrent `step` over the whole episode (`context="recurrent"`); any model can act over a sliding window of
+its last K steps (`context=K`), which is how the Decision Transformer acts. By default each model acts with
+the context it was trained with (`auto_context`).
 
 Fetch success at a horizon H (seed 001, Table 2: H = 50 and 100) is "the achieved goal came within 0.05 of the
 desired goal at some step t < H", not "is within 0.05 at step H − 1". Seed 001 measures "trials which are able
@@ -320,22 +323,23 @@ def evaluate(
         def env_fn() -> gym.Env:
             return make_env(spec.env_id, max_episode_steps=horizon, **env_kwargs)
 
-    venv = gym.vector.SyncVectorEnv(
-        [lambda: FaultTolerantEnv(env_fn())] * n_episodes,
-        autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP,
-    )
+    envs = [FaultTolerantEnv(env_fn()) for _ in range(n_episodes)]
+    space = envs[0].observation_space
+    obs = gym.vector.utils.create_empty_array(space, n_episodes)  # the batch the policy sees, filled in place
     records = [EpisodeRecord(seed=seed + i) for i in range(n_episodes)]
     start = time.perf_counter()
     threads = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     try:
-        obs, reset_info = venv.reset(seed=[seed + i for i in range(n_episodes)])
-        reward = None  # the reward of the previous action: the policy lowers its returns-to-go by it
-        done = np.zeros(n_episodes, dtype=bool)
-        if "fault" in reset_info:
-            for i in np.flatnonzero(reset_info["_fault"]):
-                records[i].fault, done[i] = str(reset_info["fault"][i]), True
+        last = []  # each copy's latest observation; a finished copy keeps its last one
+        for i, env in enumerate(envs):
+            o, info = env.reset(seed=seed + i)
+            if "fault" in info:
+                records[i].fault = str(info["fault"])
+            last.append(o)
+        done = np.array([rec.fault is not None for rec in records])
+        reward = np.zeros(n_episodes)  # the reward of each copy's previous action: its returns-to-go drop by it
         own_bar = not isinstance(progress, tqdm)
         bar = (
             tqdm(total=horizon, desc=f"eval {kind} {spec.env_id}", unit="step", disable=not progress, leave=False)
@@ -344,20 +348,22 @@ def evaluate(
         )
         steps_done = 0
         for t in range(horizon):
-            action = policy.act(obs, reward)  # (n, act_dim)
-            obs, reward, terminated, truncated, info = venv.step(action.astype(np.float64))
-            for i in np.flatnonzero(~done):
+            gym.vector.utils.concatenate(space, last, obs)
+            action = policy.act(obs, reward if t else None).astype(np.float64)  # (n, act_dim)
+            for i in np.flatnonzero(~done):  # only the copies still playing: a finished one is not stepped again
+                last[i], r, terminated, truncated, info = envs[i].step(action[i])
                 rec = records[i]
-                rec.episode_return += float(reward[i])
+                reward[i] = r
+                rec.episode_return += float(r)
                 rec.length += 1
-                if "fault" in info and info.get("_fault", np.zeros(n_episodes, bool))[i]:
-                    rec.fault = str(info["fault"][i])
-                if "is_success" in info and info.get("_is_success", np.ones(n_episodes, bool))[i]:
-                    success = bool(info["is_success"][i])
-                    rec.success = success
-                    if success and rec.first_success_step is None:
+                if "fault" in info:
+                    rec.fault = str(info["fault"])
+                if "is_success" in info:
+                    rec.success = bool(info["is_success"])
+                    if rec.success and rec.first_success_step is None:
                         rec.first_success_step = t
-            done |= terminated | truncated
+                done[i] = terminated or truncated
+            reward[done] = 0.0  # finished copies: their rows are still in the batch, but nothing reads them
             bar.update(1)
             steps_done += 1
             if done.all():
@@ -367,7 +373,8 @@ def evaluate(
         else:
             bar.update(horizon - steps_done)  # episodes that ended early: the rest of this rollout's share
     finally:
-        venv.close()
+        for env in envs:
+            env.close()
         model.train(was_training)
         torch.set_num_threads(threads)
     result = EvaluationResult(
