@@ -225,6 +225,20 @@ def test_a_fault_ends_its_episode_only():
     assert result.aggregates()["faults"] == 2
 
 
+def test_a_finished_copy_is_not_stepped_again():
+    """Each copy plays its own episode and stops: no auto-reset episodes in copies that ended early."""
+    log: list = []
+    result = evaluate(
+        tiny_model("s4dm", "Hopper-v5"),
+        n_episodes=4,
+        env_fn=lambda: RecordSteps(make_env("Hopper-v5"), log),
+        progress=False,
+    )
+    lengths = [e.length for e in result.episodes]
+    assert len(set(lengths)) > 1 and max(lengths) < 1000  # the untrained hopper falls, at different steps
+    assert [len(ep["actions"]) for ep in log] == lengths  # one reset per copy, and only its own steps
+
+
 def test_bad_arguments_say_what_is_wrong():
     fetch = tiny_model("bc", "FetchReach-v4")
     with pytest.raises(ValueError, match="state_dim=16.*Hopper-v5"):
