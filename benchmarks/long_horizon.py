@@ -224,6 +224,15 @@ def result_row(env_id: str, T: int, model: str, seed: int, dataset: str, argv: l
     }  # fmt: skip
 
 
+def curriculum_flags(model: str, T: int, warm_dir: Path) -> list[str]:
+    """examples/train.py flags of a curriculum model's run at T: start from the T / 10 checkpoint `warm_dir`;
+    -stretch also divides its S4 step sizes Δ by T / (T / 10)."""
+    flags = ["--init_from", str(warm_dir)]
+    if model == "s4dm-n256-noln-stretch":
+        flags += ["--init_time_scale", str(T // warm_source(T))]
+    return flags
+
+
 def warm_stage(T: int, seed: int, args: argparse.Namespace, results_path: Path, done: set) -> dict:
     """The curriculum's first stage for s4dm-n256-noln-warm or -stretch at T: the s4dm-n256-noln run at T / 10 of this
     seed, reused when runs/ holds its finished checkpoint at the default step count, trained (and recorded in
@@ -299,9 +308,7 @@ def sweep(args: argparse.Namespace) -> None:
                 warm = None
                 if model in CURRICULUM:
                     warm = warm_stage(T, seed, args, results_path, done)
-                    argv += ["--init_from", str(warm["run_dir"])]
-                    if model == "s4dm-n256-noln-stretch":
-                        argv += ["--init_time_scale", str(T // warm_source(T))]
+                    argv += curriculum_flags(model, T, warm["run_dir"])
                 t0 = time.perf_counter()
                 cost = run_one(argv, run_dir)
                 row = result_row(env_id, T, model, seed, dataset, argv, run_dir, cost, time.perf_counter() - t0)

@@ -300,9 +300,10 @@ def test_long_horizon_s4dm_variants_reach_the_model_config(tmp_path):
 
 
 def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_path, monkeypatch):
-    """s4dm-n256-noln-warm and -stretch at T = 1000 (--quick): the T = 100 s4dm-n256-noln stage trains once
-    and gets its own row, both T = 1000 runs start from its checkpoint (grown embedding, its normalisation;
-    -stretch with Δ / 10), the table shows both stages, and a second sweep reuses everything."""
+    """s4dm-n256-noln-warm at T = 1000 (--quick): the T = 100 s4dm-n256-noln stage trains once and gets its own
+    row, the T = 1000 run starts from its checkpoint (grown embedding, its normalisation), the table shows both
+    stages, and a second sweep reuses everything. -stretch's runs differ only in their flags (checked here on
+    `curriculum_flags`; what --init_time_scale does to Δ is test_training's)."""
     import json
     import os
     import subprocess
@@ -315,14 +316,12 @@ def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_pat
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     out = tmp_path / "out"
     cmd = [sys.executable, str(root / "benchmarks" / "long_horizon.py"), "--horizons", "1000", "--seeds", "0",
-           "--models", "s4dm-n256-noln-warm", "s4dm-n256-noln-stretch", "--no-graph", "--quick", "--eval-episodes",
+           "--models", "s4dm-n256-noln-warm", "--no-graph", "--quick", "--eval-episodes",
            "2", "--out", str(out)]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
-    assert [(r["model"], r["horizon"]) for r in rows] == [
-        ("s4dm-n256-noln", 100), ("s4dm-n256-noln-warm", 1000), ("s4dm-n256-noln-stretch", 1000),
-    ]  # fmt: skip
+    assert [(r["model"], r["horizon"]) for r in rows] == [("s4dm-n256-noln", 100), ("s4dm-n256-noln-warm", 1000)]
     first, second = out / "runs" / "DelayedCredit-T100-v0-s4dm-n256-noln-s0", out / "runs" / (
         "DelayedCredit-T1000-v0-s4dm-n256-noln-warm-s0"
     )
@@ -332,14 +331,17 @@ def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_pat
     assert (a["max_ep_len"], b["max_ep_len"]) == (100, 1000) and b["state_std"] == a["state_std"]
     wa, wb = load_file(first / "model.safetensors"), load_file(second / "model.safetensors")
     assert wb["embed_timestep.weight"].shape[0] == 1000 and wa.keys() == wb.keys()
-    stretch_dir = out / "runs" / "DelayedCredit-T1000-v0-s4dm-n256-noln-stretch-s0"
-    stretched = json.loads((stretch_dir / "config.json").read_text())
-    assert rows[2]["warm_from"] == first.name and stretched["dt_min"] == pytest.approx(a["dt_min"] / 10)
     assert b["dt_min"] == a["dt_min"]
+    from benchmarks.long_horizon import curriculum_flags
+
+    assert curriculum_flags("s4dm-n256-noln-warm", 1000, first) == ["--init_from", str(first)]
+    assert curriculum_flags("s4dm-n256-noln-stretch", 1000, first) == [
+        "--init_from", str(first), "--init_time_scale", "10",
+    ]  # fmt: skip
     table = (out / "README.md").read_text()
     assert "| t = 0 | 1000 | s4dm-n256-noln-warm | recurrent | 1 |" in table and "30 at T = 100, then 30" in table
     again = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
-    assert len((out / "results.jsonl").read_text().splitlines()) == 3 and "warm start for T=" not in again.stdout
+    assert len((out / "results.jsonl").read_text().splitlines()) == 2 and "warm start for T=" not in again.stdout
 
     # the read-out diagnostic on the T = 100 checkpoint at T = 1000: one row per Δ scale, on 4 held-out episodes
     from benchmarks import long_horizon_decode

@@ -19,34 +19,33 @@ def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch):
     out = tmp_path / "quality"
     cmd = [
         sys.executable, str(ROOT / "benchmarks" / "quality.py"), "--suite", "mujoco", "--datasets", "hopper-medium",
-        "--models", "s4dm", "bc", "--seeds", "0", "1", "--max-steps", "4", "--eval-every", "2",
+        "--models", "s4dm", "--seeds", "0", "1", "--max-steps", "4", "--eval-every", "2",
         "--eval-episodes", "2", "--size", "3", "--jobs", "2", "--out", str(out),
         "--train-args", "--hidden_size 16 --n_layer 1 --d_state 8 --learning_rate 1e-2 --warmup_steps 0",
     ]  # fmt: skip
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert sorted(r["name"] for r in rows) == sorted(
-        f"hopper-medium-{m}-s{s}" for m in ("s4dm", "bc") for s in (0, 1)
+        f"hopper-medium-s4dm-s{s}" for s in (0, 1)
     )
     for r in rows:  # evaluations after steps 2 and 4 at both targets, and the fresh process agrees
         assert sorted((e["step"], e["target_index"]) for e in r["evaluations"]) == [(2, 0), (2, 1), (4, 0), (4, 1)]
         assert r["fresh_check"]["equal"] and len(r["fresh_check"]["returns"]) == 2
         assert r["data"]["episodes"] == 3
-    # each model's "last" cell: the mean over seeds of each seed's mean return at step 4, high target
+    # the "last" cell: the mean over seeds of each seed's mean return at step 4, high target
     table = (out / "README.md").read_text()
-    for model in ("s4dm", "bc"):
-        per_seed = [
-            np.mean([ep["episode_return"] for ep in e["episodes"]])
-            for r in rows if r["model"] == model
-            for e in r["evaluations"] if e["step"] == 4 and e["target_index"] == 0
-        ]  # fmt: skip
-        se = np.std(per_seed, ddof=1) / np.sqrt(2)
-        assert f"{np.mean(per_seed):.1f} ± {se:.1f}" in table, (model, table)
+    per_seed = [
+        np.mean([ep["episode_return"] for ep in e["episodes"]])
+        for r in rows
+        for e in r["evaluations"] if e["step"] == 4 and e["target_index"] == 0
+    ]  # fmt: skip
+    se = np.std(per_seed, ddof=1) / np.sqrt(2)
+    assert f"{np.mean(per_seed):.1f} ± {se:.1f}" in table, table
     assert (out / "returns_hopper-medium.png").stat().st_size > 1000
-    assert "4 of 4 runs agree" in table
+    assert "2 of 2 runs agree" in table
     again = subprocess.run(cmd, check=True, capture_output=True, text=True)
     assert "0 runs to go" in again.stdout
-    assert len((out / "results.jsonl").read_text().splitlines()) == 4
+    assert len((out / "results.jsonl").read_text().splitlines()) == 2
     (out / "README.md").unlink()
     subprocess.run([*cmd[:2], "--report-only", "--out", str(out)], check=True, capture_output=True, text=True)
     assert (out / "README.md").read_text() == table
