@@ -101,15 +101,24 @@ def run_name(suite: str, dataset: str, model: str, seed: int, lr: float) -> str:
 
 
 def read_rows(path: Path) -> list[dict]:
+    """The rows of `path`, one per run: a later row with the name of an earlier one (two sweeps that both ran it,
+    before runs were claimed) is left out with a warning, so that no run counts twice in a mean."""
     if not path.is_file():
         return []
-    rows = []
+    rows, first_line = [], {}
     for i, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
         if line.strip():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError as exc:
                 raise ValueError(f"{path}, line {i}: not valid JSON ({exc.msg}); fix or delete that line") from exc
+            name = row.get("name")
+            if name in first_line:
+                print(f"warning: {path}, line {i}: a second row for run {name} (first: line {first_line[name]}); "
+                      "it is left out, delete it", file=sys.stderr)  # fmt: skip
+                continue
+            first_line[name] = i
+            rows.append(row)
     return rows
 
 

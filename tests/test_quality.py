@@ -76,3 +76,14 @@ def test_a_run_is_taken_by_one_sweep_only(tmp_path):
     free = tmp_path / "runs" / "free-run"
     assert _claim({"name": "free-run"}, results, free) is None
     assert (free / "sweep.pid").read_text() == str(os.getpid())
+
+
+def test_a_run_with_two_rows_counts_once(tmp_path, capsys):
+    """Two sweeps that both finished a run (before runs were claimed) left two rows: the second is left out."""
+    from benchmarks.quality import read_rows
+
+    path = tmp_path / "results.jsonl"
+    path.write_text("".join(json.dumps({"name": n, "k": i}) + "\n" for i, n in enumerate(["a", "b", "a"])))
+    assert [(r["name"], r["k"]) for r in read_rows(path)] == [("a", 0), ("b", 1)]
+    assert "line 3: a second row for run a (first: line 1)" in capsys.readouterr().err
+
