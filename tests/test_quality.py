@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,6 +50,19 @@ def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch):
     (out / "README.md").unlink()
     subprocess.run([*cmd[:2], "--report-only", "--out", str(out)], check=True, capture_output=True, text=True)
     assert (out / "README.md").read_text() == table
+
+    # the re-evaluation on fresh episodes: one row, its table recounted from the row, and a rerun skips it
+    from benchmarks import quality_recheck
+
+    quality_recheck.main(["hopper-medium-s4dm-s0", "--episodes", "3", "--out", str(out)])
+    (row,) = [json.loads(x) for x in (out / "recheck.jsonl").read_text().splitlines()]
+    assert row["run"] == "hopper-medium-s4dm-s0" and len(row["returns"]) == len(row["lengths"]) == 3
+    x = np.asarray(row["returns"])
+    assert f"| 3 | {x.mean():.0f} ± {x.std(ddof=1) / np.sqrt(3):.0f} |" in (out / "RECHECK.md").read_text()
+    quality_recheck.main(["hopper-medium-s4dm-s0", "--episodes", "3", "--out", str(out)])
+    assert len((out / "recheck.jsonl").read_text().splitlines()) == 1
+    with pytest.raises(SystemExit):
+        quality_recheck.main(["hopper-medium-dt-s0", "--out", str(out)])  # no such run
 
 
 def test_a_variant_runs_under_its_own_name(tmp_path, capsys):

@@ -1,0 +1,104 @@
+"""Re-evaluate finished quality-sweep runs on many fresh episodes: is a gap between two models in the sweep's
+last-iteration cell (10 episodes a seed) larger than its evaluation noise?
+
+    python benchmarks/quality_recheck.py walker2d-medium-s4dm-s1 walker2d-medium-dt-s1 [--episodes 100]
+
+Each run's final checkpoint (`results/quality/runs/NAME`) plays `--episodes` episodes at the run's high target
+with its training context, seeded from `--seed` on (default 20000: apart from the sweep's 10000+, so these are
+new episodes). The rollouts go in batches of 50 copies. One JSON row per run and episode count is appended to
+`results/quality/recheck.jsonl`, and a second invocation skips the rows that are there. The table, mean ± s.e.
+over the episodes beside the sweep's own 10-episode last evaluation, is printed and written to
+`results/quality/RECHECK.md`. Run folders are not committed; `python benchmarks/quality.py` rebuilds a missing
+one (same seed, same data).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.quality import OUT, _code_version, last_return, read_rows  # noqa: E402
+
+BATCH = 50
+
+
+def recheck(run_dir: Path, target: float, episodes: int, seed: int) -> dict:
+    """Returns and lengths of `episodes` fresh episodes of the checkpoint in `run_dir` at `target`."""
+    import torch
+
+    from hf_s4dm.evaluation import evaluate, load_checkpoint
+
+    torch.set_num_threads(1)
+    model = load_checkpoint(str(run_dir))
+    returns, lengths = [], []
+    for start in range(seed, seed + episodes, BATCH):
+        n = min(BATCH, seed + episodes - start)
+        result = evaluate(model, n_episodes=n, seed=start, target_return=target, progress=False)
+        returns += [e.episode_return for e in result.episodes]
+        lengths += [e.length for e in result.episodes]
+    return {"returns": returns, "lengths": lengths}
+
+
+def table(rows: list[dict], sweep: dict[str, dict]) -> str:
+    lines = [
+        "# Re-evaluation of finished sweep runs on fresh episodes",
+        "",
+        "`python benchmarks/quality_recheck.py NAME...`: each run's final checkpoint at its high target, with its "
+        "training context, on new episode seeds (20000+). Mean ± s.e. over the episodes; the sweep's own last "
+        "evaluation (10 episodes, seeds 10000+) beside it.",
+        "",
+        "| run | episodes | return (mean ± s.e.) | fell before step 1000 | sweep's last (10 ep) | code |",
+        "|---|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        x = np.asarray(r["returns"])
+        se = x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else float("nan")
+        falls = sum(n < 1000 for n in r["lengths"])
+        swept = f"{last_return(sweep[r['run']]):.0f}" if r["run"] in sweep else "—"
+        lines.append(f"| {r['run']} | {len(x)} | {x.mean():.0f} ± {se:.0f} | {falls} | {swept} | {r['code']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="*", help="run names of results.jsonl (folders under --out/runs)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=20000)
+    p.add_argument("--out", type=Path, default=OUT)
+    args = p.parse_args(argv)
+    if args.episodes < 2:
+        p.error("--episodes must be >= 2 (a standard error needs two)")
+    sweep = {r["name"]: r for r in read_rows(args.out / "results.jsonl")}
+    for name in args.runs:
+        if name not in sweep:
+            p.error(f"{name}: no row in {args.out / 'results.jsonl'}; name a finished run")
+        if not (args.out / "runs" / name / "model.safetensors").is_file():
+            p.error(f"{name}: no checkpoint in {args.out / 'runs' / name}; rerun it with benchmarks/quality.py")
+    path = args.out / "recheck.jsonl"
+    done = {r["name"] for r in read_rows(path)}
+    for name in args.runs:
+        key = f"{name}-e{args.episodes}-s{args.seed}"  # a row per run, episode count and first seed
+        if key in done:
+            continue
+        run = sweep[name]
+        got = recheck(args.out / "runs" / name, run["targets"][0], args.episodes, args.seed)
+        row = {"name": key, "run": name, "episodes": args.episodes, "seed": args.seed, "target": run["targets"][0],
+               "code": _code_version(), **got}  # fmt: skip
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(row) + "\n")
+        print(f"{name}: {np.mean(got['returns']):.0f} over {args.episodes} episodes", flush=True)
+    text = table(read_rows(path), sweep)
+    (args.out / "RECHECK.md").write_text(text, encoding="utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
