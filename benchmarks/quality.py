@@ -477,16 +477,17 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
     ]
     for dataset in FETCH:
         task, kind = dataset[len("fetch"):].split("-", 1)
-        for m in MODELS:
-            rs = groups.get((dataset, m), [])
-            if not rs:
-                continue
+        present = [m for m in MODELS if groups.get((dataset, m))]
+        for m in present:
+            rs = groups[(dataset, m)]
             s50, s100 = curve(rs, value=success_within(50)), curve(rs, value=success_within(100))
             ret = curve(rs)
             b50, l50 = _cell(s50, digits=0, pct=True)
             b100, l100 = _cell(s100, digits=0, pct=True)
             seed = SEED001_SUCCESS[task][kind]
-            seed_cell = f"{'—' if seed[0] is None else seed[0]}% / {seed[1]}%" if m == "dt" else ""
+            # the seed's DT beside our DT, or beside the first model of the cell while our DT has no row
+            shown = "dt" if "dt" in present else present[0]
+            seed_cell = f"{'—' if seed[0] is None else seed[0]}% / {seed[1]}%" if m == shown else ""
             lines.append(
                 f"| {task} | {kind} | {m.upper() if m != 's4dm' else 'S4DM'} | {len(rs)} | {b50} | {l50} | {b100} | "
                 f"{l100} | {_cell(ret, digits=2)[1]} | {rs[0]['data']['return_mean']:.2f} | {seed_cell} |"
