@@ -101,15 +101,24 @@ def run_name(suite: str, dataset: str, model: str, seed: int, lr: float) -> str:
 
 
 def read_rows(path: Path) -> list[dict]:
+    """The rows of `path`, one per run: a later row with the name of an earlier one (two sweeps that both ran it,
+    before runs were claimed) is left out with a warning, so that no run counts twice in a mean."""
     if not path.is_file():
         return []
-    rows = []
+    rows, first_line = [], {}
     for i, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
         if line.strip():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError as exc:
                 raise ValueError(f"{path}, line {i}: not valid JSON ({exc.msg}); fix or delete that line") from exc
+            name = row.get("name")
+            if name in first_line:
+                print(f"warning: {path}, line {i}: a second row for run {name} (first: line {first_line[name]}); "
+                      "it is left out, delete it", file=sys.stderr)  # fmt: skip
+                continue
+            first_line[name] = i
+            rows.append(row)
     return rows
 
 
@@ -468,16 +477,17 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
     ]
     for dataset in FETCH:
         task, kind = dataset[len("fetch"):].split("-", 1)
-        for m in MODELS:
-            rs = groups.get((dataset, m), [])
-            if not rs:
-                continue
+        present = [m for m in MODELS if groups.get((dataset, m))]
+        for m in present:
+            rs = groups[(dataset, m)]
             s50, s100 = curve(rs, value=success_within(50)), curve(rs, value=success_within(100))
             ret = curve(rs)
             b50, l50 = _cell(s50, digits=0, pct=True)
             b100, l100 = _cell(s100, digits=0, pct=True)
             seed = SEED001_SUCCESS[task][kind]
-            seed_cell = f"{'—' if seed[0] is None else seed[0]}% / {seed[1]}%" if m == "dt" else ""
+            # the seed's DT beside our DT, or beside the first model of the cell while our DT has no row
+            shown = "dt" if "dt" in present else present[0]
+            seed_cell = f"{'—' if seed[0] is None else seed[0]}% / {seed[1]}%" if m == shown else ""
             lines.append(
                 f"| {task} | {kind} | {m.upper() if m != 's4dm' else 'S4DM'} | {len(rs)} | {b50} | {l50} | {b100} | "
                 f"{l100} | {_cell(ret, digits=2)[1]} | {rs[0]['data']['return_mean']:.2f} | {seed_cell} |"
