@@ -228,15 +228,14 @@ def test_a_fault_ends_its_episode_only():
 def test_a_finished_copy_is_not_stepped_again():
     """Each copy plays its own episode and stops: no auto-reset episodes in copies that ended early."""
     log: list = []
-    result = evaluate(
-        tiny_model("s4dm", "Hopper-v5"),
-        n_episodes=4,
-        env_fn=lambda: RecordSteps(make_env("Hopper-v5"), log),
-        progress=False,
-    )
-    lengths = [e.length for e in result.episodes]
-    assert len(set(lengths)) > 1 and max(lengths) < 1000  # the untrained hopper falls, at different steps
-    assert [len(ep["actions"]) for ep in log] == lengths  # one reset per copy, and only its own steps
+    limits = iter([3, 6, 9, 12])  # each copy's own time limit, so the episodes end at different steps
+
+    def env_fn():
+        return RecordSteps(make_env("Hopper-v5", max_episode_steps=next(limits)), log)
+
+    result = evaluate(tiny_model("s4dm", "Hopper-v5"), n_episodes=4, env_fn=env_fn, progress=False)
+    assert [e.length for e in result.episodes] == [3, 6, 9, 12]
+    assert [len(ep["actions"]) for ep in log] == [3, 6, 9, 12]  # one reset per copy, and only its own steps
 
 
 def test_bad_arguments_say_what_is_wrong():
