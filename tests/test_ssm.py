@@ -236,6 +236,28 @@ def test_chunked_cauchy_equals_one_chunk_with_gradients() -> None:
         assert torch.allclose(g1, g2, atol=1e-4)
 
 
+def test_cauchy_backward_by_hand_matches_autograd_of_the_plain_sum() -> None:
+    """The hand-written backward of the Cauchy sum against autograd through the plain broadcast formula."""
+    torch.manual_seed(12)
+    v = torch.randn(4, 3, 8, dtype=torch.complex128, requires_grad=True)
+    lam = torch.complex(-torch.rand(3, 8, dtype=torch.float64) - 0.1, torch.randn(3, 8, dtype=torch.float64))
+    lam.requires_grad_(True)
+    a = torch.randn(3, 11, dtype=torch.complex128, requires_grad=True)
+    b = torch.randn(11, dtype=torch.complex128)
+    assert torch.autograd.gradcheck(lambda v, lam, a: cauchy_conj(v, lam, a, b), (v, lam, a))
+    lam2, v2 = torch.cat([lam, lam.conj()], -1), torch.cat([v, v.conj()], -1)
+    plain = torch.einsum(
+        "vhn,hnf->vhf", v2, (a[:, None, :] - b[None, None, :] * lam2[:, :, None]).reciprocal()
+    )
+    fast = cauchy_conj(v, lam, a, b)
+    assert torch.allclose(fast, plain, atol=1e-12)
+    w = torch.randn_like(plain)
+    g_plain = torch.autograd.grad((plain * w).real.sum(), (v, lam, a))
+    g_fast = torch.autograd.grad((fast * w).real.sum(), (v, lam, a))
+    for name, g1, g2 in zip(("v", "lam", "a"), g_plain, g_fast):
+        assert torch.allclose(g1, g2, atol=1e-10), name
+
+
 @pytest.mark.parametrize("mode,init", MODES[:2])
 def test_step_follows_parameter_updates(mode: str, init: str) -> None:
     torch.manual_seed(11)
