@@ -52,7 +52,9 @@ class S4DecisionCache:
     steps: int = 0
     prev_time: torch.Tensor | None = None
     weights: _StepWeights | None = None
-    keep: tuple[torch.Tensor, torch.Tensor] | None = None  # () 0 and 1: the first step's `keep`, the later ones'
+    keep: tuple[torch.Tensor, torch.Tensor] | None = (
+        None  # () 0 and 1: the first step's `keep`, the later ones'
+    )
     run: Callable | None = None
 
 
@@ -95,7 +97,9 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         self.embed_state = nn.Linear(config.state_dim, H)
         self.embed_action = nn.Linear(config.act_dim, H)
         # DT's embedding layer norm; config.embed_layer_norm=False leaves the embeddings' sizes to the SSM
-        self.embed_ln = nn.LayerNorm(H, eps=config.layer_norm_epsilon) if config.embed_layer_norm else nn.Identity()
+        self.embed_ln = (
+            nn.LayerNorm(H, eps=config.layer_norm_epsilon) if config.embed_layer_norm else nn.Identity()
+        )
         self.embed_dropout = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(
             S4Block(
@@ -266,7 +270,11 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
                 f"S4DecisionModel.{where}: timesteps must be integers (torch.long), got {timesteps.dtype}"
             )
         bound = self.embed_timestep.num_embeddings  # config.max_ep_len
-        lo, hi = torch.stack(torch.aminmax(timesteps)).tolist()  # one pass, one device sync
+        if 0 < timesteps.numel() <= 1024 and timesteps.device.type == "cpu":  # a step's batch: ~1 µs, not ~8
+            values = timesteps.reshape(-1).tolist()
+            lo, hi = min(values), max(values)
+        else:
+            lo, hi = torch.stack(torch.aminmax(timesteps)).tolist()  # one pass, one device sync
         if lo < 0 or hi >= bound:
             raise ValueError(
                 f"S4DecisionModel.{where}: timesteps must lie in [0, max_ep_len={bound}), got values in [{lo}, "
@@ -275,7 +283,6 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
             )
 
     # ------------------------------------------------------------------ recurrent inference
-    @torch.no_grad()
     def step(
         self,
         states: torch.FloatTensor,
@@ -292,6 +299,21 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         Returns `(action_preds (B, act_dim), cache)`; over an episode these equal `forward(...).action_preds[:, t]`
         on the whole prefix. Call in eval mode (dropout off).
         """
+        if (
+            torch.is_grad_enabled()
+        ):  # no graph; under inference_mode (the evaluator) the no_grad switch is skipped
+            with torch.no_grad():
+                return self._step(states, returns_to_go, timesteps, prev_actions, cache)
+        return self._step(states, returns_to_go, timesteps, prev_actions, cache)
+
+    def _step(
+        self,
+        states: torch.Tensor,
+        returns_to_go: torch.Tensor,
+        timesteps: torch.Tensor,
+        prev_actions: torch.Tensor | None,
+        cache: S4DecisionCache | None,
+    ) -> tuple[torch.Tensor, S4DecisionCache]:
         state_dim, act_dim = self.embed_state.in_features, self.embed_action.in_features  # the config's
         if states.dim() != 2 or states.shape[-1] != state_dim:
             raise ValueError(f"step: states must be (B, state_dim={state_dim}), got {tuple(states.shape)}")
@@ -304,7 +326,9 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         if B == 0:
             raise ValueError("step: empty batch (B=0); pass the states of at least one rollout")
         self._check_dtypes_and_timesteps(
-            "step", {"states": states, "returns_to_go": returns_to_go, "prev_actions": prev_actions}, timesteps
+            "step",
+            {"states": states, "returns_to_go": returns_to_go, "prev_actions": prev_actions},
+            timesteps,
         )
         if cache is not None and cache.prev_timesteps is not None and cache.prev_timesteps.shape[0] != B:
             raise ValueError(
@@ -355,6 +379,15 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
 
 
 # ---------------------------------------------------------------------- the recurrent step as one graph
+# The modes whose step takes its tokens one at a time, through the closed form of a 1-token run, instead of one
+# closed form for the whole run. For dplr, Ā = diag + rank 1, so a run of c tokens carries rank c: its closed
+# form holds 4c + 1 planes per layer (13 for 3 tokens) and makes as many passes over the state as c 1-token runs,
+# whose form holds 5. With the caches cold between environment steps the planes are what a step waits for, so
+# token by token is faster at every batch size measured (1-50). Diag has no low-rank part: its closed form holds
+# 2c + 1 planes and makes fewer passes over the state than c runs, and is the faster at batch >= 2.
+TOKEN_BY_TOKEN_MODES = ("dplr",)
+
+
 class _StepSpec(NamedTuple):
     """The architecture's constants that the step's graph is specialised on."""
 
@@ -374,7 +407,7 @@ class _StepWeights(NamedTuple):
     embed_b: torch.Tensor  # (3H,)
     time: torch.Tensor  # (max_ep_len, H) the timestep embedding (the parameter itself)
     embed_ln: torch.Tensor | None  # (2, H) embed_ln's weight and bias, None without it
-    ssm: tuple[RealRun, ...]  # each S4 layer over this step's tokens, in closed form (ssm_step_real)
+    ssm: tuple[RealRun, ...]  # each S4 layer over this step's tokens (dplr: over one token) in closed form
     norm: torch.Tensor  # (n_layer, 2, H) each block's layer norm weight and bias
     out_w: torch.Tensor  # (n_layer, 2H, H) each block's output_linear, before the GLU
     out_b: torch.Tensor  # (n_layer, 2H)
@@ -393,7 +426,8 @@ class _StepWeights(NamedTuple):
         def ln(m: nn.Module) -> torch.Tensor | None:
             return torch.stack([m.weight, m.bias]) if isinstance(m, nn.LayerNorm) else None
 
-        c, last = cfg.tokens_per_step, len(blocks) - 1
+        last = len(blocks) - 1
+        c = 1 if cfg.mode in TOKEN_BY_TOKEN_MODES else cfg.tokens_per_step  # see TOKEN_BY_TOKEN_MODES
         dtype = model.embed_state.weight.dtype
         ssm = tuple(blk.layer.real_run(c, last_only=i == last, dtype=dtype) for i, blk in enumerate(blocks))
         head = model.predict_action[0]
@@ -409,7 +443,9 @@ class _StepWeights(NamedTuple):
             final_ln=ln(model.final_ln),
             head_w=head.weight.detach().clone(),
             head_b=head.bias.detach().clone(),
-            spec=_StepSpec(cfg.token_layout, cfg.prenorm, cfg.activation, cfg.action_tanh, cfg.layer_norm_epsilon),
+            spec=_StepSpec(
+                cfg.token_layout, cfg.prenorm, cfg.activation, cfg.action_tanh, cfg.layer_norm_epsilon
+            ),
         )
 
 
@@ -461,7 +497,7 @@ def recurrent_step(
         if token_keep is not None:
             z = z * token_keep
         # (B, c_out, H): the last block reads out only its last token, s_t (interleaved) or the fused one
-        y, state = run(w.ssm[i], z, layer_states[i])
+        y, state = _ssm_tokens(w.ssm[i], z, layer_states[i], last_only=i == last)
         new_states.append(state)
         y = _ACTIVATIONS[spec.activation](y)  # (B, c_out, H)
         y = F.glu(F.linear(y, w.out_w[i], w.out_b[i]), dim=-1)  # (B, c_out, 2H) -> (B, c_out, H)
@@ -471,6 +507,21 @@ def recurrent_step(
     x = _layer_norm(x[:, -1], w.final_ln, spec.eps)  # (B, H)
     action = F.linear(x, w.head_w, w.head_b)  # (B, act_dim)
     return (torch.tanh(action) if spec.action_tanh else action), time, torch.stack(new_states)
+
+
+def _ssm_tokens(
+    r: RealRun, z: torch.Tensor, state: torch.Tensor, last_only: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One layer's SSM over the step's tokens z (B, c, H): in one closed form when `r` is built for c tokens,
+    else token by token through the 1-token form. Returns (y (B, c_out, H), the new state); c_out = 1 with
+    `last_only` (the last block, whose earlier readouts feed nothing: the compiler drops them)."""
+    if r.T.shape[1] == z.shape[1]:
+        return run(r, z, state)
+    ys = []
+    for k in range(z.shape[1]):
+        y, state = run(r, z[:, k : k + 1], state)
+        ys.append(y)
+    return (ys[-1] if last_only else torch.cat(ys, dim=1)), state
 
 
 _STEP = compiled(recurrent_step, "S4DecisionModel.step")

@@ -229,6 +229,9 @@ class _AheadOfTime:
                     os.unlink(tmp)
         self.loader = torch._inductor.aoti_load_package(str(path)).loader
         self.out_spec = exported.call_spec.out_spec
+        # a flat tuple of tensors (the step's) is returned as such, without a pytree walk per call
+        spec = self.out_spec
+        self._flat_out = spec.type is tuple and all(spec.child(i).is_leaf() for i in range(spec.num_children))
         self.n_head = len(args) - 1
         self._tail: Any = None
         self._tail_tensors: list[torch.Tensor] = []
@@ -241,7 +244,8 @@ class _AheadOfTime:
                 raise ValueError("every tensor argument must be contiguous (the package is built for their strides)")
             self._tail, self._tail_tensors = tail, tensors
         head = [x if x.is_contiguous() else x.contiguous() for x in args[:-1]]
-        return tree_unflatten(self.loader.run([*head, *self._tail_tensors]), self.out_spec)
+        out = self.loader.run([*head, *self._tail_tensors])
+        return tuple(out) if self._flat_out else tree_unflatten(out, self.out_spec)
 
 
 def compiled(fn: Callable, what: str) -> CompiledFunction:
