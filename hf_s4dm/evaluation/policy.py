@@ -148,8 +148,9 @@ class DecisionPolicy:
         check_context(self.context, self.kind)
         self.max_ep_len = getattr(config, "max_ep_len", 4096)
         self.device = next(model.parameters()).device
-        self._mean = torch.tensor(self.normalization.state_mean, device=self.device)  # (state_dim,) float32
-        self._std = torch.tensor(self.normalization.state_std, device=self.device)
+        # host-side (numpy, float32) state statistics: an observation is normalised before it becomes a tensor
+        self._mean = np.asarray(self.normalization.state_mean, dtype=np.float32)  # (state_dim,)
+        self._std = np.asarray(self.normalization.state_std, dtype=np.float32)
         self.reset()
 
     @classmethod
@@ -172,7 +173,7 @@ class DecisionPolicy:
         if seed is not None:
             torch.manual_seed(seed)
         self._t = 0
-        self._rtg: torch.Tensor | None = None  # (B, 1) scaled returns-to-go, made at the first act
+        self._rtg: np.ndarray | None = None  # (B, 1) float32 scaled returns-to-go, made at the first act
         self._actor = (
             _Recurrent(self.model)
             if self.context == "recurrent"
@@ -183,16 +184,17 @@ class DecisionPolicy:
         """(B, state_dim) normalised states and whether the observation was a single one (no batch axis)."""
         if isinstance(observation, Mapping):  # a Fetch goal observation
             observation = flatten_goal_observation(observation)
-        obs = torch.as_tensor(np.asarray(observation), dtype=torch.float32, device=self.device)
-        single = obs.dim() == 1
+        obs = np.asarray(observation, dtype=np.float32)
+        single = obs.ndim == 1
         if single:
             obs = obs[None]
-        if obs.dim() != 2 or obs.shape[1] != self._mean.shape[0]:
+        if obs.ndim != 2 or obs.shape[1] != self._mean.shape[0]:
             raise ValueError(
                 f"DecisionPolicy.act: expected an observation of {self._mean.shape[0]} values (or a batch "
                 f"(B, {self._mean.shape[0]})), got shape {tuple(obs.shape)}"
             )
-        return (obs - self._mean) / self._std, single
+        # float32 arithmetic on the host, as torch's on the CPU (the same IEEE roundings), one copy to the device
+        return torch.from_numpy((obs - self._mean) / self._std).to(self.device), single
 
     def act(self, observation: Any, reward: float | np.ndarray | None = None) -> np.ndarray:
         """The action for `observation` (state_dim,) or a batch (B, state_dim), as float32 (act_dim,) or (B, act_dim).
@@ -203,15 +205,16 @@ class DecisionPolicy:
         states, single = self._states(observation)
         B = states.shape[0]
         if self._rtg is None:
-            self._rtg = torch.full((B, 1), self.target_return / self.return_scale, device=self.device)
+            self._rtg = np.full((B, 1), self.target_return / self.return_scale, dtype=np.float32)
         elif self._rtg.shape[0] != B:
             raise ValueError(f"DecisionPolicy.act: {B} observations but this episode started with {self._rtg.shape[0]}")
         if reward is not None and self._t > 0:
-            r = torch.as_tensor(np.asarray(reward), dtype=torch.float32, device=self.device).reshape(B, 1)
-            self._rtg = self._rtg - r / self.return_scale
-        timesteps = torch.full((B,), min(self._t, self.max_ep_len - 1), dtype=torch.long, device=self.device)
+            r = np.asarray(reward, dtype=np.float32).reshape(B, 1)
+            self._rtg = self._rtg - r / np.float32(self.return_scale)
+        rtg = torch.from_numpy(self._rtg).to(self.device)
+        timesteps = torch.from_numpy(np.full((B,), min(self._t, self.max_ep_len - 1), dtype=np.int64)).to(self.device)
         with torch.inference_mode():
-            action = self._actor.act(states, self._rtg, timesteps)  # (B, act_dim)
+            action = self._actor.act(states, rtg, timesteps)  # (B, act_dim)
         self._t += 1
         action = action.float().cpu().numpy()
         return action[0] if single else action

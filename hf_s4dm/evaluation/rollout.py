@@ -160,6 +160,8 @@ class FaultTolerantEnv(gym.Wrapper):
         super().__init__(env)
         self._last_obs = None
         self._fault: str | None = None
+        space = env.observation_space  # read once: every step checks against it
+        self._box_shape = space.shape if isinstance(space, gym.spaces.Box) else None  # None: no Box checks
 
     def _placeholder(self) -> np.ndarray:
         # a vector env needs an observation of the right shape from every copy, even a broken one
@@ -169,14 +171,17 @@ class FaultTolerantEnv(gym.Wrapper):
 
     def _malformed(self, obs: Any) -> str | None:
         """What is wrong with the form of a Box observation (not numbers, wrong shape), or None."""
-        if not isinstance(self.observation_space, gym.spaces.Box):
+        if self._box_shape is None:
             return None
-        try:
-            shape = np.asarray(obs, dtype=np.float64).shape
-        except (TypeError, ValueError):
-            return f"observation is not numeric ({type(obs).__name__})"
-        if shape != self.observation_space.shape:
-            return f"observation has shape {shape}, the observation space {self.observation_space.shape}"
+        if isinstance(obs, np.ndarray) and obs.dtype.kind in "fiu":  # the usual case, without a copy
+            shape = obs.shape
+        else:
+            try:
+                shape = np.asarray(obs, dtype=np.float64).shape
+            except (TypeError, ValueError):
+                return f"observation is not numeric ({type(obs).__name__})"
+        if shape != self._box_shape:
+            return f"observation has shape {shape}, the observation space {self._box_shape}"
         return None
 
     def reset(self, **kwargs):
@@ -187,7 +192,7 @@ class FaultTolerantEnv(gym.Wrapper):
             self._fault = f"env error: reset raised {type(exc).__name__}: {exc}"
         else:
             bad = self._malformed(obs)
-            if bad is None and isinstance(self.observation_space, gym.spaces.Box) and not np.all(np.isfinite(obs)):
+            if bad is None and self._box_shape is not None and not np.isfinite(obs).all():
                 bad = "observation is non-finite"
             self._fault = None if bad is None else f"env error: reset returned an {bad}"
         if self._fault is not None:
@@ -198,7 +203,7 @@ class FaultTolerantEnv(gym.Wrapper):
     def step(self, action):
         if self._fault is not None:  # the episode already ended with a fault
             return self._placeholder(), 0.0, True, False, {"fault": self._fault}
-        if not np.all(np.isfinite(action)):
+        if not np.isfinite(action).all():
             self._fault = "model: non-finite action (NaN or inf)"
             return self._placeholder(), 0.0, True, False, {"fault": self._fault}
         try:
@@ -209,11 +214,11 @@ class FaultTolerantEnv(gym.Wrapper):
         bad = self._malformed(obs)
         if bad is not None:
             self._fault = f"env error: step returned an {bad}"
-        elif np.ndim(reward) != 0 or np.asarray(reward).dtype.kind not in "iuf":
+        elif not isinstance(reward, float) and (
+            np.ndim(reward) != 0 or np.asarray(reward).dtype.kind not in "iuf"
+        ):  # a Python or NumPy float (np.float64 is a float) passes without building an array
             self._fault = f"env error: step returned reward {reward!r}, not a number"
-        elif not np.isfinite(reward) or (
-            isinstance(self.observation_space, gym.spaces.Box) and not np.all(np.isfinite(obs))
-        ):
+        elif not math.isfinite(float(reward)) or (self._box_shape is not None and not np.isfinite(obs).all()):
             self._fault = "unstable simulation: non-finite state or reward after a finite action"
         if self._fault is not None:
             return self._placeholder(), 0.0, True, False, {"fault": self._fault}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch.utils.checkpoint import checkpoint
 
@@ -49,8 +51,10 @@ class _CauchySum(torch.autograd.Function):
 
 
 def _cauchy_chunk(v: torch.Tensor, lam: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(V, H, Fc): the Cauchy sums of one chunk of frequencies."""
-    return _CauchySum.apply(v, lam, a, b)
+    """(V, H, Fc): the Cauchy sums of one chunk of frequencies, in the inputs' widest dtype (batched matmuls take one
+    dtype; a float64 model passes complex128 λ and a beside complex64 points b)."""
+    dtype = functools.reduce(torch.promote_types, (v.dtype, lam.dtype, a.dtype, b.dtype))
+    return _CauchySum.apply(v.to(dtype), lam.to(dtype), a.to(dtype), b.to(dtype))
 
 
 def cauchy_conj(
