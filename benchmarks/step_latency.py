@@ -1,6 +1,7 @@
 """Per-step action latency inside a rollout: S4DM `step` against the stock Decision Transformer.
 
     python benchmarks/step_latency.py [--batch 1 16] [--t 10 100 1000] [--threads 1] [--device cpu]
+        [--modes dplr diag] [--dplr-form tokens|closed]
 
 Both models at hidden 128, 3 layers (DT: 1 head). For each episode position t it times one action: S4DM's
 recurrent `step` with its cache already advanced to t, DT over its last K = 20 steps, and DT over the whole
@@ -10,7 +11,8 @@ so the printed ratios hold even where absolute times drift on a shared machine.
 `step` compiles its graph on the first call of a rollout for each batch size (see hf_s4dm/ssm/ssm_compile.py);
 that call is timed on its own, after the layers' discretisation (paid once per set of weights). Inductor keeps
 what it compiled on disk, so a second run of this script compiles faster; `TORCHINDUCTOR_CACHE_DIR=$(mktemp -d)`
-gives the cold cost. HF_S4DM_COMPILE=0 times the eager step.
+gives the cold cost. HF_S4DM_COMPILE=0 times the eager step. `--dplr-form closed` times dplr's step with one closed
+form for the step's 3 tokens instead of token by token (`TOKEN_BY_TOKEN_MODES` in hf_s4dm/models/s4dm/modeling_s4dm.py).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import torch
 from transformers import DecisionTransformerConfig, DecisionTransformerModel
 
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
+from hf_s4dm.models.s4dm import modeling_s4dm
 
 STATE_DIM, ACT_DIM, K = 11, 3, 20
 
@@ -104,7 +107,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--modes", nargs="+", default=["dplr", "diag"], choices=["dplr", "diag"])
+    parser.add_argument(
+        "--dplr-form", default="tokens", choices=["tokens", "closed"],
+        help="dplr's step token by token (the default) or in one closed form for the step's tokens",
+    )  # fmt: skip
     args = parser.parse_args()
+    if args.dplr_form == "closed":
+        modeling_s4dm.TOKEN_BY_TOKEN_MODES = ()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     max_len = max(args.t) + 1
@@ -116,10 +126,11 @@ def main() -> None:
     ).to(device).eval()  # fmt: skip
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {args.threads} thread(s)"
     print(
-        f"device: {name}; hidden 128, 3 layers; K = {K}; median of {args.repeats} interleaved calls; ms per action"
+        f"device: {name}; hidden 128, 3 layers; K = {K}; median of {args.repeats} interleaved calls; ms per action; "
+        f"dplr step: {args.dplr_form}"
     )
     header = f"{'model':<10}{'B':>4}{'t':>6}{'S4DM step':>11}{'DT K=20':>10}{'DT whole':>10}{'K=20/S4':>9}{'whole/S4':>10}"
-    for mode in ("dplr", "diag"):
+    for mode in args.modes:
         s4 = S4DecisionModel(
             S4DecisionConfig(state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3, mode=mode,
                              max_ep_len=max(4096, max_len))
