@@ -212,6 +212,27 @@ def ensure_dataset(name: str, size: int) -> tuple[str, dict]:
     return ds.spec.dataset_id, stats
 
 
+def ensure_datasets(items: set[tuple[str, int]]) -> list[tuple[str, int]]:
+    """Build (once) every (dataset, episodes) before any training starts; returns them in the order this process
+    took them. A dataset that another sweep is building now is left for later, so two sweeps started together
+    build two datasets at once instead of one waiting on the other (a fresh machine has all 12 Fetch datasets to
+    build, ~5 min each). When every one left is being built elsewhere, this waits for the first of them."""
+    from hf_s4dm.data.reference import reference_dataset_busy
+
+    pending, order = sorted(items), []
+    while pending:
+        for item in list(pending):
+            if not reference_dataset_busy(*item):
+                ensure_dataset(*item)  # builds it, or opens it if it is there (or waits if just taken)
+                pending.remove(item)
+                order.append(item)
+        if pending:  # all being built elsewhere: wait for the first (the build lock), then look again
+            item = pending.pop(0)
+            ensure_dataset(*item)
+            order.append(item)
+    return order
+
+
 _FRESH = """
 import json, sys
 import hf_s4dm
@@ -341,9 +362,7 @@ def sweep(args: argparse.Namespace) -> None:
             print(r["name"], f"lr {r['learning_rate']:g}, {r['max_steps']} steps, {r['size']} episodes")
         return
     args.out.mkdir(parents=True, exist_ok=True)
-    # datasets first, one at a time: two jobs must not build the same dataset at once
-    for name, size in sorted({(r["dataset"], r["size"]) for r in todo}):
-        ensure_dataset(name, size)
+    ensure_datasets({(r["dataset"], r["size"]) for r in todo})
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         for fut in [pool.submit(run_one, r, results, args.out / "runs") for r in todo]:
             fut.result()

@@ -101,3 +101,43 @@ def test_a_run_with_two_rows_counts_once(tmp_path, capsys):
     assert [(r["name"], r["k"]) for r in read_rows(path)] == [("a", 0), ("b", 1)]
     assert "line 3: a second row for run a (first: line 1)" in capsys.readouterr().err
 
+
+
+def test_a_dataset_another_sweep_is_building_is_taken_last(tmp_path, monkeypatch):
+    """Two sweeps started together build two datasets at once: the one whose build lock another process holds is
+    left for later (not waited on first), then opened once that build ends."""
+    import threading
+    import time
+
+    from filelock import FileLock
+    from minari.storage import get_dataset_path
+
+    from benchmarks.quality import ensure_datasets
+    from hf_s4dm.data.reference import reference_dataset_busy, reference_dataset_id
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    held, free = ("hopper-medium", 2), ("hopper-medium", 3)
+    held_path, free_path = (get_dataset_path(reference_dataset_id(*item)) for item in (held, free))
+    held_path.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(held_path.parent / f".{held_path.name}.lock"))  # the lock build_reference_dataset takes
+    taken, release = threading.Event(), threading.Event()
+
+    def other_sweep():  # holds the build lock of `held` until `free` has been built by the sweep under test
+        with lock:
+            taken.set()
+            release.wait(timeout=30)
+
+    thread = threading.Thread(target=other_sweep)
+    thread.start()
+    taken.wait(timeout=10)
+    assert reference_dataset_busy(*held) and not reference_dataset_busy(*free)
+
+    def release_when_free_is_built():
+        while not (free_path / "data").is_dir():
+            time.sleep(0.05)
+        release.set()
+
+    threading.Thread(target=release_when_free_is_built, daemon=True).start()
+    assert ensure_datasets({held, free}) == [free, held]  # sorted, `held` would have come first
+    thread.join()
+    assert (held_path / "data").is_dir() and not reference_dataset_busy(*held)

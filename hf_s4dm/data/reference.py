@@ -433,13 +433,36 @@ def _episodes_for_steps(env: gym.Env, policy: Policy, seed: int, steps: int, pro
     return episode
 
 
+def _build_lock(path: Path) -> FileLock:
+    """The build lock of the dataset folder `path`: a file beside it, hidden from Minari's listing."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return FileLock(str(path.parent / f".{path.name}.lock"))
+
+
+def reference_dataset_busy(
+    name: str,
+    size: str | int = "small",
+    seed: int = 0,
+    max_episode_steps: int | None = None,
+    weights_dir: str | Path | None = None,
+) -> bool:
+    """Whether another process is building this reference dataset now (it holds the build lock), so that a caller
+    with several to build can build another one first instead of waiting (benchmarks/quality.py)."""
+    dataset_id = reference_dataset_id(name, size, seed, max_episode_steps, weights_dir)
+    lock = _build_lock(get_dataset_path(dataset_id))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        return True
+    lock.release()
+    return False
+
+
 @contextlib.contextmanager
 def _one_build_at_a_time(dataset_id: str, path: Path) -> Iterator[None]:
     """Holds the build lock of `dataset_id`: a second build of the same recipe (another shell, another rank,
-    train.py's default dataset) waits here for the first, then opens what it wrote instead of failing on it.
-    The lock file sits beside the dataset folder, hidden from Minari's listing."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    lock = FileLock(str(path.parent / f".{path.name}.lock"))
+    train.py's default dataset) waits here for the first, then opens what it wrote instead of failing on it."""
+    lock = _build_lock(path)
     try:
         lock.acquire(timeout=0)
     except Timeout:
