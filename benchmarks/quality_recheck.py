@@ -2,9 +2,11 @@
 last-iteration cell (10 episodes a seed) larger than its evaluation noise?
 
     python benchmarks/quality_recheck.py walker2d-medium-s4dm-s1 walker2d-medium-dt-s1 [--episodes 100]
+    python benchmarks/quality_recheck.py fetchpush-expert-s4dm-s0 --target -6   # another return target
 
 Each run's final checkpoint (`results/quality/runs/NAME`) plays `--episodes` episodes at the run's high target
-with its training context, seeded from `--seed` on (default 20000: apart from the sweep's 10000+, so these are
+(or `--target`) with its training context, for the env's own time limit (Fetch: 50 steps, so a Fetch row's
+success is seed 001's success within 50 steps), seeded from `--seed` on (default 20000: apart from the sweep's 10000+, so these are
 new episodes). The rollouts go in batches of 50 copies. One JSON row per run and episode count is appended to
 `results/quality/recheck.jsonl`, and a second invocation skips the rows that are there. The table, mean ± s.e.
 over the episodes beside the sweep's own 10-episode last evaluation, is printed and written to
@@ -30,20 +32,25 @@ BATCH = 50
 
 
 def recheck(run_dir: Path, target: float, episodes: int, seed: int) -> dict:
-    """Returns and lengths of `episodes` fresh episodes of the checkpoint in `run_dir` at `target`."""
+    """Returns, lengths and (Fetch) successes of `episodes` fresh episodes of the checkpoint in `run_dir` at
+    `target`."""
     import torch
 
     from hf_s4dm.evaluation import evaluate, load_checkpoint
 
     torch.set_num_threads(1)
     model = load_checkpoint(str(run_dir))
-    returns, lengths = [], []
+    returns, lengths, success = [], [], []
     for start in range(seed, seed + episodes, BATCH):
         n = min(BATCH, seed + episodes - start)
         result = evaluate(model, n_episodes=n, seed=start, target_return=target, progress=False)
         returns += [e.episode_return for e in result.episodes]
         lengths += [e.length for e in result.episodes]
-    return {"returns": returns, "lengths": lengths}
+        success += [e.success for e in result.episodes]
+    got = {"returns": returns, "lengths": lengths}
+    if any(s is not None for s in success):  # Fetch: success = within 0.05 of the goal at some step
+        got["success"] = [bool(s) for s in success]
+    return got
 
 
 def table(rows: list[dict], sweep: dict[str, dict]) -> str:
@@ -54,15 +61,22 @@ def table(rows: list[dict], sweep: dict[str, dict]) -> str:
         "training context, on new episode seeds (20000+). Mean ± s.e. over the episodes; the sweep's own last "
         "evaluation (10 episodes, seeds 10000+) beside it.",
         "",
-        "| run | episodes | return (mean ± s.e.) | fell before step 1000 | sweep's last (10 ep) | code |",
-        "|---|---:|---:|---:|---:|---|",
+        "| run | episodes | return (mean ± s.e.) | target | fell before step 1000 | success (Fetch) | "
+        "sweep's last (10 ep) | code |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         x = np.asarray(r["returns"])
         se = x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else float("nan")
-        falls = sum(n < 1000 for n in r["lengths"])
-        swept = f"{last_return(sweep[r['run']]):.0f}" if r["run"] in sweep else "—"
-        lines.append(f"| {r['run']} | {len(x)} | {x.mean():.0f} ± {se:.0f} | {falls} | {swept} | {r['code']} |")
+        fetch = "success" in r
+        falls = "—" if fetch else sum(n < 1000 for n in r["lengths"])
+        success = f"{100 * np.mean(r['success']):.0f} %" if fetch else "—"
+        decimals = 2 if fetch else 0  # Fetch returns are a few units
+        swept = f"{last_return(sweep[r['run']]):.{decimals}f}" if r["run"] in sweep and not fetch else "—"
+        lines.append(
+            f"| {r['run']} | {len(x)} | {x.mean():.{decimals}f} ± {se:.{decimals}f} | {r.get('target', '—'):g} | "
+            f"{falls} | {success} | {swept} | {r['code']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -71,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("runs", nargs="*", help="run names of results.jsonl (folders under --out/runs)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=20000)
+    p.add_argument("--target", type=float, default=None, help="return target (default: each run's high target)")
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args(argv)
     if args.episodes < 2:
@@ -84,16 +99,20 @@ def main(argv: list[str] | None = None) -> int:
     path = args.out / "recheck.jsonl"
     done = {r["name"] for r in read_rows(path)}
     for name in args.runs:
-        key = f"{name}-e{args.episodes}-s{args.seed}"  # a row per run, episode count and first seed
+        key = f"{name}-e{args.episodes}-s{args.seed}"  # a row per run, episode count, first seed (and target)
+        if args.target is not None:
+            key += f"-t{args.target:g}"
         if key in done:
             continue
         run = sweep[name]
-        got = recheck(args.out / "runs" / name, run["targets"][0], args.episodes, args.seed)
-        row = {"name": key, "run": name, "episodes": args.episodes, "seed": args.seed, "target": run["targets"][0],
+        target = run["targets"][0] if args.target is None else args.target
+        got = recheck(args.out / "runs" / name, target, args.episodes, args.seed)
+        row = {"name": key, "run": name, "episodes": args.episodes, "seed": args.seed, "target": target,
                "code": _code_version(), **got}  # fmt: skip
         with open(path, "a", encoding="utf-8") as f:
             f.write(json.dumps(row) + "\n")
-        print(f"{name}: {np.mean(got['returns']):.0f} over {args.episodes} episodes", flush=True)
+        tail = f", success {100 * np.mean(got['success']):.0f} %" if "success" in got else ""
+        print(f"{name} at {target:g}: return {np.mean(got['returns']):.2f} over {args.episodes} episodes{tail}", flush=True)
     text = table(read_rows(path), sweep)
     (args.out / "RECHECK.md").write_text(text, encoding="utf-8")
     print(text)

@@ -61,6 +61,11 @@ def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch):
     assert f"| 3 | {x.mean():.0f} ± {x.std(ddof=1) / np.sqrt(3):.0f} |" in (out / "RECHECK.md").read_text()
     quality_recheck.main(["hopper-medium-s4dm-s0", "--episodes", "3", "--out", str(out)])
     assert len((out / "recheck.jsonl").read_text().splitlines()) == 1
+    # another return target is another row (same episode seeds), not a skip of the first
+    quality_recheck.main(["hopper-medium-s4dm-s0", "--episodes", "3", "--target", "100", "--out", str(out)])
+    rows = [json.loads(x) for x in (out / "recheck.jsonl").read_text().splitlines()]
+    assert [r["target"] for r in rows] == [row["target"], 100.0] and row["target"] != 100.0
+    assert rows[1]["returns"] != rows[0]["returns"]  # the model is conditioned on the target it is given
     with pytest.raises(SystemExit):
         quality_recheck.main(["hopper-medium-dt-s0", "--out", str(out)])  # no such run
 
