@@ -46,9 +46,11 @@ def recheck(run_dir: Path, target: float, episodes: int, seed: int) -> dict:
         result = evaluate(model, n_episodes=n, seed=start, target_return=target, progress=False)
         returns += [e.episode_return for e in result.episodes]
         lengths += [e.length for e in result.episodes]
-        success += [e.success for e in result.episodes]
+        # Fetch: success = within 0.05 of the goal at some step of the episode (seed 001's; the sweep's success at
+        # 50 steps), not at its last step (`EpisodeRecord.success`): a pushed object can pass the goal and move on
+        success += [None if e.success is None else e.first_success_step is not None for e in result.episodes]
     got = {"returns": returns, "lengths": lengths}
-    if any(s is not None for s in success):  # Fetch: success = within 0.05 of the goal at some step
+    if any(s is not None for s in success):
         got["success"] = [bool(s) for s in success]
     return got
 
