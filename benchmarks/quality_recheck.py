@@ -59,9 +59,10 @@ def table(rows: list[dict], sweep: dict[str, dict]) -> str:
     lines = [
         "# Re-evaluation of finished sweep runs on fresh episodes",
         "",
-        "`python benchmarks/quality_recheck.py NAME...`: each run's final checkpoint at its high target, with its "
-        "training context, on new episode seeds (20000+). Mean ± s.e. over the episodes; the sweep's own last "
-        "evaluation (10 episodes, seeds 10000+) beside it.",
+        "`python benchmarks/quality_recheck.py NAME... [--target T]`: each run's final checkpoint at its high target "
+        "(or the row's `--target`), with its training context, on new episode seeds (20000+), for the env's own time "
+        "limit. Mean ± s.e. over the episodes; the sweep's own last evaluation (10 episodes, seeds 10000+) beside it "
+        "(MuJoCo). Fetch success: within 0.05 of the goal at some step of the 50.",
         "",
         "| run | episodes | return (mean ± s.e.) | target | fell before step 1000 | success (Fetch) | "
         "sweep's last (10 ep) | code |",
