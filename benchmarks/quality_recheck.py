@@ -3,6 +3,7 @@ last-iteration cell (10 episodes a seed) larger than its evaluation noise?
 
     python benchmarks/quality_recheck.py walker2d-medium-s4dm-s1 walker2d-medium-dt-s1 [--episodes 100]
     python benchmarks/quality_recheck.py fetchpush-expert-s4dm-s0 --target -6   # another return target
+    python benchmarks/quality_recheck.py fetchpush-expert-s4dm-s0 --target start  # a target for each start
 
 Each run's final checkpoint (`results/quality/runs/NAME`) plays `--episodes` episodes at the run's high target
 (or `--target`) with its training context, for the env's own time limit (Fetch: 50 steps, so a Fetch row's
@@ -27,32 +28,44 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.quality import OUT, _code_version, last_return, read_rows  # noqa: E402
+from hf_s4dm.envs.specs import get_spec  # noqa: E402
 
 BATCH = 50
 
 
-def recheck(run_dir: Path, target: float, episodes: int, seed: int) -> dict:
+def recheck(run_dir: Path, target, episodes: int, seed: int) -> dict:
     """Returns, lengths and (Fetch) successes of `episodes` fresh episodes of the checkpoint in `run_dir` at
-    `target`."""
+    `target` (a return, or a `StartTargets`: then also each episode's own target)."""
     import torch
 
     from hf_s4dm.evaluation import evaluate, load_checkpoint
 
     torch.set_num_threads(1)
     model = load_checkpoint(str(run_dir))
-    returns, lengths, success = [], [], []
+    returns, lengths, success, targets = [], [], [], []
     for start in range(seed, seed + episodes, BATCH):
         n = min(BATCH, seed + episodes - start)
         result = evaluate(model, n_episodes=n, seed=start, target_return=target, progress=False)
         returns += [e.episode_return for e in result.episodes]
         lengths += [e.length for e in result.episodes]
+        targets += [e.target_return for e in result.episodes]
         # Fetch: success = within 0.05 of the goal at some step of the episode (seed 001's; the sweep's success at
         # 50 steps), not at its last step (`EpisodeRecord.success`): a pushed object can pass the goal and move on
         success += [None if e.success is None else e.first_success_step is not None for e in result.episodes]
     got = {"returns": returns, "lengths": lengths}
     if any(s is not None for s in success):
         got["success"] = [bool(s) for s in success]
+    if callable(target):
+        got["episode_targets"] = targets
     return got
+
+
+def target_label(row: dict) -> str:
+    """The row's target for the table: a return, or the per-start rule with the mean it asked for."""
+    t = row.get("target")
+    if isinstance(t, str):
+        return f"{t} (mean {np.mean(row['episode_targets']):.2f})"
+    return "—" if t is None else f"{t:g}"
 
 
 def table(rows: list[dict], sweep: dict[str, dict]) -> str:
@@ -77,7 +90,7 @@ def table(rows: list[dict], sweep: dict[str, dict]) -> str:
         decimals = 2 if fetch else 0  # Fetch returns are a few units
         swept = f"{last_return(sweep[r['run']]):.{decimals}f}" if r["run"] in sweep and not fetch else "—"
         lines.append(
-            f"| {r['run']} | {len(x)} | {x.mean():.{decimals}f} ± {se:.{decimals}f} | {r.get('target', '—'):g} | "
+            f"| {r['run']} | {len(x)} | {x.mean():.{decimals}f} ± {se:.{decimals}f} | {target_label(r)} | "
             f"{falls} | {success} | {swept} | {r['code']} |"
         )
     return "\n".join(lines) + "\n"
@@ -88,34 +101,54 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("runs", nargs="*", help="run names of results.jsonl (folders under --out/runs)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=20000)
-    p.add_argument("--target", type=float, default=None, help="return target (default: each run's high target)")
+    p.add_argument(
+        "--target", default=None,
+        help="return target (default: each run's high target), or 'start': each episode asks for the --quantile of "
+        "the returns its run's data earned from the 50 nearest starts (StartTargets; Fetch)",
+    )  # fmt: skip
+    p.add_argument("--quantile", type=float, default=0.9, help="with --target start (default 0.9)")
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args(argv)
+    if args.target is not None and args.target != "start":
+        try:
+            args.target = float(args.target)
+        except ValueError:
+            p.error(f"--target {args.target!r}: give a return (a number) or 'start'")
     if args.episodes < 2:
         p.error("--episodes must be >= 2 (a standard error needs two)")
     sweep = {r["name"]: r for r in read_rows(args.out / "results.jsonl")}
     for name in args.runs:
         if name not in sweep:
             p.error(f"{name}: no row in {args.out / 'results.jsonl'}; name a finished run")
+        if args.target == "start" and get_spec(sweep[name]["env_id"]).family != "fetch":
+            p.error(f"{name}: --target start is for goal tasks (Fetch); {sweep[name]['env_id']} has no goal distance")
         if not (args.out / "runs" / name / "model.safetensors").is_file():
             p.error(f"{name}: no checkpoint in {args.out / 'runs' / name}; rerun it with benchmarks/quality.py")
     path = args.out / "recheck.jsonl"
     done = {r["name"] for r in read_rows(path)}
     for name in args.runs:
         key = f"{name}-e{args.episodes}-s{args.seed}"  # a row per run, episode count, first seed (and target)
-        if args.target is not None:
+        if args.target == "start":
+            key += f"-tstart-q{args.quantile:g}"
+        elif args.target is not None:
             key += f"-t{args.target:g}"
         if key in done:
             continue
         run = sweep[name]
         target = run["targets"][0] if args.target is None else args.target
+        if target == "start":
+            from hf_s4dm.evaluation import StartTargets
+
+            trained_on = json.loads((args.out / "runs" / name / "run.json").read_text())["dataset"]  # its reward too
+            target = StartTargets.from_dataset(trained_on["id"], args.quantile, reward_type=trained_on["reward_type"])
         got = recheck(args.out / "runs" / name, target, args.episodes, args.seed)
-        row = {"name": key, "run": name, "episodes": args.episodes, "seed": args.seed, "target": target,
+        label = target.describe() if callable(target) else target
+        row = {"name": key, "run": name, "episodes": args.episodes, "seed": args.seed, "target": label,
                "code": _code_version(), **got}  # fmt: skip
         with open(path, "a", encoding="utf-8") as f:
             f.write(json.dumps(row) + "\n")
         tail = f", success {100 * np.mean(got['success']):.0f} %" if "success" in got else ""
-        print(f"{name} at {target:g}: return {np.mean(got['returns']):.2f} over {args.episodes} episodes{tail}", flush=True)
+        print(f"{name} at {target_label(row)}: return {np.mean(got['returns']):.2f} over {args.episodes} episodes{tail}", flush=True)
     text = table(read_rows(path), sweep)
     (args.out / "RECHECK.md").write_text(text, encoding="utf-8")
     print(text)

@@ -393,3 +393,82 @@ def test_policy_flattens_a_fetch_goal_observation():
     flat = DecisionPolicy(model, target_return=0.0).act(flatten_goal_observation(raw))
     assert as_dict.shape == (4,)
     np.testing.assert_array_equal(as_dict, flat)
+
+
+def test_start_targets_are_the_quantile_of_the_nearest_starts():
+    """At each grid point the table holds the quantile of the returns of the k starts nearest to it, and reads
+    between grid points by interpolation, flat beyond the data's range."""
+    from hf_s4dm.evaluation import StartTargets
+
+    rng = np.random.default_rng(0)
+    d = rng.uniform(0.0, 0.4, 300)
+    r = -15.0 * d + rng.normal(0.0, 0.3, 300)  # returns fall with the start distance, as in Fetch
+    t = StartTargets.from_starts(d, r, quantile=0.9, neighbours=20)
+    for g, got in zip(t.distances[::7], t.returns[::7]):
+        nearest = sorted(range(300), key=lambda i: (abs(d[i] - g), i))[:20]
+        assert got == pytest.approx(np.quantile(r[nearest], 0.9))
+    assert t.distances[0] == d.min() and t.distances[-1] == d.max()
+    # a near start is asked for more than a far one, and more than the data's mean there
+    near, far = t(np.array([[0.0] * 4 + [0.05, 0, 0], [0.0] * 4 + [0.35, 0, 0]]))
+    assert near > far
+    assert near > np.mean(r[np.abs(d - 0.05) < 0.02])
+    beyond = t(np.array([[0.0] * 3 + [9.0, 0, 0]]))[0]
+    assert beyond == pytest.approx(t.returns[-1])
+    with pytest.raises(ValueError, match="300 start distances but 299"):
+        StartTargets.from_starts(d, r[:-1])
+    with pytest.raises(ValueError, match="finite"):
+        StartTargets.from_starts(np.r_[d[:-1], np.nan], r)
+    with pytest.raises(ValueError, match="quantile"):
+        StartTargets.from_starts(d, r, quantile=1.5)
+    with pytest.raises(ValueError, match="fewer than neighbours"):
+        StartTargets.from_starts(d[:5], r[:5], neighbours=10)
+    with pytest.raises(ValueError, match="flattened goal observations"):
+        t(np.zeros((2, 5)))
+
+
+def test_each_fetch_copy_is_asked_for_its_own_start_target(tmp_path, monkeypatch):
+    """A table read from a real Minari Fetch dataset gives every evaluated copy the target of its own first
+    observation (recomputed here from a fresh reset with the same seed); the policy starts each copy's
+    returns-to-go there and lowers them by its rewards."""
+    import minari
+
+    from hf_s4dm.data.collect import collect
+    from hf_s4dm.envs.fetch import goal_distance
+    from hf_s4dm.evaluation import StartTargets
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    collect("FetchReach-v4", "random", n_episodes=12, dataset_id="hf_s4dm/fetchreach/starts-v0", seed=5,
+            max_episode_steps=10, progress=False)  # fmt: skip
+    # recorded with Minari's sparse reward, relabelled dense (−distance) as training would
+    targets = StartTargets.from_dataset(
+        "hf_s4dm/fetchreach/starts-v0", quantile=0.5, neighbours=3, reward_type="dense"
+    )
+    # the same table from Minari's own episodes (dict observations), dense returns recomputed from the goals
+    starts, returns = [], []
+    for ep in minari.load_dataset("hf_s4dm/fetchreach/starts-v0").iterate_episodes():
+        o = ep.observations
+        starts.append(goal_distance(o["achieved_goal"][0], o["desired_goal"][0]))
+        returns.append(-goal_distance(o["achieved_goal"][1:], o["desired_goal"][1:]).sum())
+    again = StartTargets.from_starts(np.array(starts), np.array(returns), quantile=0.5, neighbours=3)
+    np.testing.assert_allclose(targets.returns, again.returns, rtol=1e-5)
+    np.testing.assert_allclose(targets.distances, again.distances, rtol=1e-6)
+
+    model = tiny_model("s4dm", "FetchReach-v4")
+    result = evaluate(model, n_episodes=3, seed=40, target_return=targets, max_episode_steps=5, progress=False)
+    env = make_env("FetchReach-v4")
+    firsts = np.stack([env.reset(seed=40 + i)[0] for i in range(3)])
+    env.close()
+    expected = targets(firsts)
+    assert len(set(expected.round(6))) == 3  # three different starts, three different targets
+    np.testing.assert_allclose([e.target_return for e in result.episodes], expected)
+    assert result.target_return == pytest.approx(expected.mean())
+    assert result.target_rule == "start q0.5 of 3 nearest"
+    policy = DecisionPolicy(model, target_return=targets)
+    policy.act(firsts)
+    np.testing.assert_allclose(policy._rtg[:, 0], expected / model.config.return_scale, rtol=1e-6)
+    policy.act(firsts, reward=np.array([-0.1, -0.2, -0.3]))
+    np.testing.assert_allclose(
+        policy._rtg[:, 0], (expected - [-0.1, -0.2, -0.3]) / model.config.return_scale, rtol=1e-5
+    )
+    with pytest.raises(ValueError, match="must return 3 finite targets"):
+        DecisionPolicy(model, target_return=lambda obs: np.zeros(2)).act(firsts)

@@ -68,6 +68,10 @@ def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch):
     assert rows[1]["returns"] != rows[0]["returns"]  # the model is conditioned on the target it is given
     with pytest.raises(SystemExit):
         quality_recheck.main(["hopper-medium-dt-s0", "--out", str(out)])  # no such run
+    for bad in ("nope", "start"):  # not a return; a per-start target on a task without goals
+        with pytest.raises(SystemExit):
+            quality_recheck.main(["hopper-medium-s4dm-s0", "--target", bad, "--out", str(out)])
+    assert len((out / "recheck.jsonl").read_text().splitlines()) == 2  # nothing was added
 
 
 def test_a_variant_runs_under_its_own_name(tmp_path, capsys):

@@ -1,5 +1,6 @@
 """Evaluation: a checkpoint as a policy (`policy.py`), rollouts in the real simulators (`rollout.py`), the run's record files (`records.py`), saved
 checkpoints and the evaluate protocol (`checkpoints.py`), the report and its plots (`report.py`, `plots.py`),
+per-start return targets for goal tasks (`start_targets.py`),
 and the `hf-s4dm evaluate | report | demo` commands (`cli.py`, `demo.py`).
 """
 
@@ -15,10 +16,12 @@ from .rollout import (
     evaluate,
     first_non_finite,
 )
+from .start_targets import StartTargets
 
 __all__ = [
     "SUCCESS_HORIZONS",
     "DecisionPolicy",
+    "StartTargets",
     "EpisodeRecord",
     "EvaluationFaulted",
     "EvaluationResult",

@@ -22,7 +22,7 @@ environments with one policy.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -116,7 +116,9 @@ class DecisionPolicy:
     """A return-conditioned policy over a trained S4DM, stock `DecisionTransformerModel` or BC model.
 
     `target_return` is the return asked for at the start of an episode (default: the checkpoint's first
-    `config.target_returns`, the high target it was validated with). `state_mean`, `state_std`, `return_scale`
+    `config.target_returns`, the high target it was validated with), or a callable that maps the first
+    (unnormalised, flattened) observations (B, state_dim) of an episode to B targets, one per copy: a
+    `StartTargets` asks each start for what the data earned from starts like it (goal tasks). `state_mean`, `state_std`, `return_scale`
     replace the checkpoint's statistics; a checkpoint without them needs them here (ValueError otherwise).
     `context`: "auto" (the training context, `auto_context`), "recurrent", or K for a K-step window.
     """
@@ -124,7 +126,7 @@ class DecisionPolicy:
     def __init__(
         self,
         model: torch.nn.Module,
-        target_return: float | None = None,
+        target_return: float | Callable[[np.ndarray], np.ndarray] | None = None,
         *,
         state_mean: Sequence[float] | None = None,
         state_std: Sequence[float] | None = None,
@@ -143,7 +145,9 @@ class DecisionPolicy:
                     "target_returns; pass target_return=... (the return to ask the policy for)"
                 )
             target_return = float(targets[0])
-        self.target_return = float(target_return)
+        # a callable target is read at an episode's first observation (`act`); `target_return` is then None
+        self.target_fn = target_return if callable(target_return) else None
+        self.target_return = None if self.target_fn is not None else float(target_return)
         self.context = auto_context(config, self.kind) if context == "auto" else context
         check_context(self.context, self.kind)
         self.max_ep_len = getattr(config, "max_ep_len", 4096)
@@ -180,8 +184,9 @@ class DecisionPolicy:
             else _Window(self.model, self.context, self.model.config.act_dim)
         )
 
-    def _states(self, observation: Any) -> tuple[torch.Tensor, bool]:
-        """(B, state_dim) normalised states and whether the observation was a single one (no batch axis)."""
+    def _states(self, observation: Any) -> tuple[torch.Tensor, np.ndarray, bool]:
+        """(B, state_dim) normalised states, the raw float32 batch and whether the observation was a single one
+        (no batch axis)."""
         if isinstance(observation, Mapping):  # a Fetch goal observation
             observation = flatten_goal_observation(observation)
         obs = np.asarray(observation, dtype=np.float32)
@@ -194,7 +199,21 @@ class DecisionPolicy:
                 f"(B, {self._mean.shape[0]})), got shape {tuple(obs.shape)}"
             )
         # float32 arithmetic on the host, as torch's on the CPU (the same IEEE roundings), one copy to the device
-        return torch.from_numpy((obs - self._mean) / self._std).to(self.device), single
+        return torch.from_numpy((obs - self._mean) / self._std).to(self.device), obs, single
+
+    def _first_rtg(self, raw: np.ndarray) -> np.ndarray:
+        """(B, 1) float32 scaled returns-to-go of an episode's first step: the target, or `target_fn`'s one per copy."""
+        B = raw.shape[0]
+        if self.target_fn is None:
+            return np.full((B, 1), self.target_return / self.return_scale, dtype=np.float32)
+        targets = np.asarray(self.target_fn(raw), dtype=np.float64).reshape(-1)
+        if targets.shape != (B,) or not np.isfinite(targets).all():
+            raise ValueError(
+                f"DecisionPolicy: the target function {self.target_fn!r} must return {B} finite targets for {B} "
+                f"observations, got shape {targets.shape}{'' if np.isfinite(targets).all() else ' with non-finite values'}"
+            )
+        self.episode_targets = targets  # what each copy was asked for, for the record
+        return (targets / self.return_scale).astype(np.float32)[:, None]
 
     def act(self, observation: Any, reward: float | np.ndarray | None = None) -> np.ndarray:
         """The action for `observation` (state_dim,) or a batch (B, state_dim), as float32 (act_dim,) or (B, act_dim).
@@ -202,10 +221,10 @@ class DecisionPolicy:
         `reward` is the reward the previous action earned (None on an episode's first step): the returns-to-go
         drop by it before the model acts.
         """
-        states, single = self._states(observation)
+        states, raw, single = self._states(observation)
         B = states.shape[0]
         if self._rtg is None:
-            self._rtg = np.full((B, 1), self.target_return / self.return_scale, dtype=np.float32)
+            self._rtg = self._first_rtg(raw)
         elif self._rtg.shape[0] != B:
             raise ValueError(f"DecisionPolicy.act: {B} observations but this episode started with {self._rtg.shape[0]}")
         if reward is not None and self._t > 0:

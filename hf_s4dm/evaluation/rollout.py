@@ -54,6 +54,7 @@ class EpisodeRecord:
     success: bool | None = None
     first_success_step: int | None = None
     fault: str | None = None
+    target_return: float | None = None  # this episode's own target, where it had one (`StartTargets`)
 
 
 @dataclass
@@ -67,6 +68,7 @@ class EvaluationResult:
     episodes: list[EpisodeRecord] = field(default_factory=list)
     wall_time_s: float = 0.0
     max_episode_steps: int | None = None  # the rollout horizon; None: the spec's
+    target_rule: str | None = None  # per-episode targets (`StartTargets.describe`); target_return is then their mean
 
     @property
     def played(self) -> list[EpisodeRecord]:
@@ -136,6 +138,7 @@ class EvaluationResult:
             "env_id": self.env_id,
             "model_type": self.model_type,
             "target_return": self.target_return,
+            "target_rule": self.target_rule,
             "context": self.context,
             "max_episode_steps": self.max_episode_steps,
             "wall_time_s": self.wall_time_s,
@@ -259,6 +262,14 @@ class EvaluationFaulted(RuntimeError):
     """Every episode of an evaluation faulted: there is no return to report."""
 
 
+def _target_rule(target_return: Any) -> str | None:
+    """How per-episode targets were chosen (`StartTargets.describe`, or the callable's repr); None for a number."""
+    if not callable(target_return):
+        return None
+    describe = getattr(target_return, "describe", None)
+    return describe() if callable(describe) else repr(target_return)
+
+
 def evaluate(
     model: torch.nn.Module,
     env_id: str | None = None,
@@ -278,7 +289,8 @@ def evaluate(
     """Roll out `model` for `n_episodes` seeded episodes (seed + i) at once; returns the records and aggregates.
 
     `env_id` defaults to the checkpoint's `config.env_id`, `target_return` to its first `target_returns` entry or
-    the spec's high target. `context`: "auto" (the training context: see `auto_context`),
+    the spec's high target; a callable `target_return` (a `StartTargets`) gives each copy its own target from its
+    first observation (recorded in `EpisodeRecord.target_return`; the result's `target_return` is their mean). `context`: "auto" (the training context: see `auto_context`),
     "recurrent", or an int K for a K-step window. `num_threads` bounds torch's intra-op threads during the
     rollout (None: leave as is): per-step model calls work on tiny tensors, where thread synchronisation costs
     more than it saves, and the simulator runs on the main thread anyway. `env_fn` builds one copy of the
@@ -355,6 +367,9 @@ def evaluate(
         for t in range(horizon):
             gym.vector.utils.concatenate(space, last, obs)
             action = policy.act(obs, reward if t else None).astype(np.float64)  # (n, act_dim)
+            if t == 0 and policy.target_fn is not None:
+                for rec, target in zip(records, policy.episode_targets):
+                    rec.target_return = float(target)
             for i in np.flatnonzero(~done):  # only the copies still playing: a finished one is not stepped again
                 last[i], r, terminated, truncated, info = envs[i].step(action[i])
                 rec = records[i]
@@ -385,7 +400,10 @@ def evaluate(
     result = EvaluationResult(
         env_id=spec.env_id,
         model_type=kind,
-        target_return=float(target_return),
+        target_return=(
+            float(np.mean([r.target_return for r in records])) if policy.target_fn is not None else float(target_return)
+        ),
+        target_rule=_target_rule(target_return),
         context=str(context),
         episodes=records,
         wall_time_s=time.perf_counter() - start,
