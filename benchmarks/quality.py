@@ -488,11 +488,12 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
         "## Fetch (seed 001 Table 2 layout)",
         "",
         "Success within 0.05 of the goal at some step before 50 / 100 steps over 100 trials, at the best "
-        "evaluation (by 50-step success) and the last; mean over seeds. Seed 001: its DT, best epoch.",
+        "evaluation (by 50-step success) and the last; mean over seeds; high target, and the last evaluation at "
+        "the low target (twice as far from 0) beside it, as seed 000 shows both. Seed 001: its DT, best epoch.",
         "",
-        "| Task | Data | Model | Seeds | 50 steps best | 50 steps last | 100 steps best | 100 steps last | "
-        "Average return last | Data mean return | Seed 001 DT 50 / 100 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| Task | Data | Model | Seeds | 50 steps best | 50 steps last | 50 steps last, low target | 100 steps best | "
+        "100 steps last | Average return last | Data mean return | Seed 001 DT 50 / 100 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for dataset in FETCH:
         task, kind = dataset[len("fetch"):].split("-", 1)
@@ -502,13 +503,14 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
             s50, s100 = curve(rs, value=success_within(50)), curve(rs, value=success_within(100))
             ret = curve(rs)
             b50, l50 = _cell(s50, digits=0, pct=True)
+            low50 = _cell(curve(rs, target_index=1, value=success_within(50)), digits=0, pct=True)[1]
             b100, l100 = _cell(s100, digits=0, pct=True)
             seed = SEED001_SUCCESS[task][kind]
             # the seed's DT beside our DT, or beside the first model of the cell while our DT has no row
             shown = "dt" if "dt" in present else present[0]
             seed_cell = f"{'—' if seed[0] is None else seed[0]}% / {seed[1]}%" if m == shown else ""
             lines.append(
-                f"| {task} | {kind} | {m.upper() if m != 's4dm' else 'S4DM'} | {len(rs)} | {b50} | {l50} | {b100} | "
+                f"| {task} | {kind} | {m.upper() if m != 's4dm' else 'S4DM'} | {len(rs)} | {b50} | {l50} | {low50} | {b100} | "
                 f"{l100} | {_cell(ret, digits=2)[1]} | {rs[0]['data']['return_mean']:.2f} | {seed_cell} |"
             )
         models = {m: groups.get((dataset, m), []) for m in MODELS}
@@ -518,6 +520,45 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
     figures = ["", "Success (50 steps) against evaluation, one PNG per task and dataset:", ""]
     figures += [f"![{d}](success_{d}.png)" for d in FETCH if (out / f"success_{d}.png").is_file()]
     return lines + figures + [""]
+
+
+def start_target_section(out: Path) -> list[str]:
+    """Fetch final checkpoints at the constant high target and at per-start targets (`StartTargets`), on the same
+    100 fresh trials: the rows `benchmarks/quality_recheck.py RUN [--target start]` wrote to recheck.jsonl."""
+    rows = {r["name"]: r for r in read_rows(out / "recheck.jsonl")}
+    pairs = {}
+    for r in rows.values():
+        if "success" in r and isinstance(r["target"], str) and r["target"].startswith("start"):
+            const = rows.get(r["name"].split("-tstart")[0])
+            if const is not None:
+                pairs[r["run"]] = (const, r)
+    if not pairs:
+        return []
+    lines = [
+        "### Per-start return targets (final checkpoints, 100 fresh trials)",
+        "",
+        "In Fetch the return an episode can earn is set by its start (push expert data: returns against the first "
+        "goal distance, correlation −0.97), so one constant target asks far starts for more than any expert earned "
+        "from there. `StartTargets` asks each episode for the 0.9 quantile of the returns its run's data earned from "
+        "the 50 nearest starts. `python benchmarks/quality_recheck.py RUN` and `... RUN --target start`, seeds "
+        "20000+ (new episodes), success within 0.05 in 50 steps; rows in `recheck.jsonl`, not `results.jsonl`.",
+        "",
+        "| Task | Data | Model | constant high target | per-start target | mean per-start target | return: constant "
+        "/ per-start |",
+        "|---|---|---|---:|---:|---:|---|",
+    ]
+    for dataset in FETCH:
+        task, kind = dataset[len("fetch"):].split("-", 1)
+        for m in MODELS:
+            got = [v for k, v in pairs.items() if k.startswith(f"{dataset}-{m}-s")]
+            for const, start in got:
+                lines.append(
+                    f"| {task} | {kind} | {m.upper() if m != 's4dm' else 'S4DM'} | {100 * np.mean(const['success']):.0f} % "
+                    f"({const['target']:g}) | {100 * np.mean(start['success']):.0f} % | "
+                    f"{np.mean(start['episode_targets']):.2f} | {np.mean(const['returns']):.2f} / "
+                    f"{np.mean(start['returns']):.2f} |"
+                )
+    return lines + [""]
 
 
 def lr_section(rows: list[dict]) -> list[str]:
@@ -608,7 +649,7 @@ def report(out: Path) -> Path:
         lines += [plan_md.read_text(encoding="utf-8").strip(), ""]
     lines += [f"{len(rows)} runs in `results.jsonl`; every cell below is recomputed from it by "
               "`python benchmarks/quality.py --report-only`.", ""]  # fmt: skip
-    for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out),
+    for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out), start_target_section(out),
                     variants_section(rows), checks_section(rows)):
         lines += section
     path = out / "README.md"

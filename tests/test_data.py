@@ -185,6 +185,34 @@ def test_fetch_dicts_are_flattened_and_rewards_relabelled(fetch):
     assert get_metadata(dense)["reward_type"] == "dense"
 
 
+def test_hindsight_final_relabels_each_episode_to_the_goal_it_reached(fetch, hopper):
+    """`hindsight="final"`: every episode as recorded, then a copy whose desired goal is where the object ended (the
+    achieved goal of Minari's last observation, after the last action), in the goal columns and in the goal part of
+    every observation, rewarded −‖achieved − that goal‖ after each step; the copy's last reward is then 0."""
+    raw = list(fetch.iterate_episodes())
+    plain = from_minari(fetch, reward_type="dense", progress=False).with_format("numpy")
+    her = from_minari(fetch, reward_type="dense", hindsight="final", progress=False).with_format("numpy")
+    assert len(her) == 2 * len(raw) and get_metadata(her)["hindsight"] == "final"
+    for i, ep in enumerate(raw):
+        original, copy = her[2 * i], her[2 * i + 1]
+        for key in ("observations", "actions", "rewards", "desired_goal"):
+            np.testing.assert_array_equal(original[key], plain[i][key])
+        end = ep.observations["achieved_goal"][-1]
+        np.testing.assert_allclose(copy["desired_goal"], np.broadcast_to(end, copy["desired_goal"].shape))
+        np.testing.assert_allclose(copy["observations"][:, -3:], copy["desired_goal"])
+        np.testing.assert_array_equal(copy["observations"][:, :-3], original["observations"][:, :-3])
+        np.testing.assert_array_equal(copy["actions"], original["actions"])
+        distance = np.linalg.norm(ep.observations["achieved_goal"][1:] - end, axis=1)
+        np.testing.assert_allclose(copy["rewards"], -distance, rtol=1e-5, atol=1e-7)
+        assert copy["rewards"][-1] == 0.0
+        assert copy["policy"] == f"{original['policy']}+hindsight-final"
+        assert copy["episode_id"] == original["episode_id"] + len(raw)
+    with pytest.raises(ValueError, match="hindsight.*Fetch only"):
+        from_minari(hopper, hindsight="final", progress=False)
+    with pytest.raises(ValueError, match="hindsight must be None or one of"):
+        from_minari(fetch, hindsight="future", progress=False)
+
+
 def test_collect_mixture_of_random_and_scripted_expert(minari_root):
     # Seed 001's 90/10 datasets mix random and expert episodes; the mixture records which acted in each.
     pytest.importorskip("hf_s4dm.envs.experts")

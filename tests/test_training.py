@@ -17,6 +17,7 @@ from transformers import AutoModel, DecisionTransformerModel
 
 import hf_s4dm
 from hf_s4dm.data import DecisionTrajectoryCollator, collect, from_minari
+from hf_s4dm.envs.make import make_env
 from hf_s4dm.evaluation import evaluate
 from hf_s4dm.training.arguments import build_model, parse_args
 from hf_s4dm.training.train import main
@@ -418,7 +419,7 @@ def test_main_job_small_version(tmp_path, monkeypatch, capsys):
 def test_grid_search_through_the_trainer_resumes_and_tabulates(minari_dir, tmp_path):
     """`--hp_search` runs every point of the grid through `Trainer.hyperparameter_search` (optuna), each trial a
     fresh model with its own d_state; the table's Last column is each trial's last normalised score from its
-    own rollouts; a rerun finds nothing left to do."""
+    own rollouts; `--hp_trials` runs part of the grid and a rerun the rest; then a rerun finds nothing left."""
     import optuna
 
     from hf_s4dm.envs.specs import normalized_score
@@ -428,6 +429,9 @@ def test_grid_search_through_the_trainer_resumes_and_tabulates(minari_dir, tmp_p
         "--eval_steps", "2", "--save_strategy", "no", "--hp_search", "true",
         "--hp_space", '{"learning_rate": [1e-3, 1e-2], "d_state": [8, 16]}',
     ]  # fmt: skip
+    first = main(argv + ["--hp_trials", "3"])  # part of the grid now (a session's share), the rest on a rerun
+    done = optuna.load_study(study_name="hf_s4dm-grid", storage=first["storage"]).get_trials()
+    assert len([t for t in done if t.state.is_finished()]) == 3
     final = main(argv)
     study = optuna.load_study(study_name="hf_s4dm-grid", storage=final["storage"])
     trials = [t for t in study.get_trials() if t.state.is_finished()]
@@ -442,5 +446,49 @@ def test_grid_search_through_the_trainer_resumes_and_tabulates(minari_dir, tmp_p
         assert t.value == pytest.approx(normalized_score("Hopper-v5", mean))
         assert f"| {t.value:.1f} |" in table
     assert final["hp_search"].endswith("hp_search.md")
+    # benchmarks/table3.py's rows: each trial's raw high-target returns from the same rollouts
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.table3 import study_table
+
+    for r in study_table(out):
+        by_step = {x["step"]: np.mean([e["episode_return"] for e in x["episodes"]])
+                   for x in rows if x.get("trial") == r["trial"] and x["target_return"] == 3600}  # fmt: skip
+        assert r["raw_last"] == pytest.approx(by_step[4]) and r["raw_max"] == pytest.approx(max(by_step.values()))
+        assert r["last"] == pytest.approx(next(t.value for t in trials if t.number == r["trial"]))
     again = main(argv)
     assert len([t for t in optuna.load_study(study_name="hf_s4dm-grid", storage=again["storage"]).get_trials()]) == 4
+
+
+def test_a_fetch_run_records_its_start_targets(minari_dir, tmp_path):
+    """A Fetch training run records the returns its episodes earned by start distance in the checkpoint, so the
+    checkpoint alone can ask each episode for its own target ("start"); a checkpoint without one says what to do."""
+    from hf_s4dm.evaluation import StartTargets
+    from hf_s4dm.evaluation.checkpoints import resolve_targets
+
+    collect("FetchReach-v4", "random", n_episodes=12, dataset_id="test/fetchreach/random-v0", seed=0,
+            max_episode_steps=10, progress=False)  # fmt: skip
+    out = tmp_path / "fetch"
+    main([
+        "--dataset", "test/fetchreach/random-v0", "--model_type", "bc", "--output_dir", str(out), "--max_steps", "2",
+        "--per_device_train_batch_size", "4", "--hidden_size", "16", "--n_layer", "1", "--context_length", "5",
+        "--eval_episodes", "0", "--eval_strategy", "no", "--save_strategy", "no", "--validation_episodes", "0",
+        "--disable_tqdm", "true", "--report_to", "none",
+    ])  # fmt: skip
+    model = AutoModel.from_pretrained(out).eval()
+    recorded = StartTargets.from_config(model.config)
+    # all 12 episodes trained (no held-out share): the same table as from the dataset itself, 12 neighbours
+    expected = StartTargets.from_dataset("test/fetchreach/random-v0", neighbours=12)
+    np.testing.assert_allclose(recorded.returns, expected.returns, rtol=1e-6)
+    np.testing.assert_allclose(recorded.distances, expected.distances, rtol=1e-6)
+    assert recorded.quantile == 0.9 and recorded.neighbours == 12
+    result = evaluate(model, n_episodes=2, seed=7, target_return="start", max_episode_steps=3, progress=False)
+    firsts = []
+    for i in range(2):
+        env = make_env("FetchReach-v4")
+        firsts.append(env.reset(seed=7 + i)[0])
+        env.close()
+    np.testing.assert_allclose([e.target_return for e in result.episodes], recorded(np.stack(firsts)))
+    assert [label for label, _ in resolve_targets("high,start", model.config, "FetchReach-v4")] == ["high", "start"]
+    model.config.start_targets = None  # as a checkpoint from before the table, or from data without goals
+    with pytest.raises(ValueError, match="config.start_targets.*StartTargets.from_dataset"):
+        evaluate(model, n_episodes=1, target_return="start", progress=False)

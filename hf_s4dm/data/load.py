@@ -13,34 +13,37 @@ from .validation import validate_episodes
 
 
 def load_episodes(
-    path_or_id: str, name: str | None = None, reward_type: RewardType | None = None, progress: bool = True
+    path_or_id: str,
+    name: str | None = None,
+    reward_type: RewardType | None = None,
+    progress: bool = True,
+    hindsight: str | None = None,
 ) -> datasets.Dataset:
     """The episode dataset behind `path_or_id`.
 
     In order: a folder written by `Dataset.save_to_disk` (an episode dataset, loaded as is); a Minari dataset
     folder; a local parquet/arrow/json file in the D4RL v2 layout (`from_hub`); a local Minari id; a hub id
-    (`from_hub(path_or_id, name)`). `reward_type` relabels Minari goal-conditioned data (see `from_minari`). Returns the episode dataset; raises FileNotFoundError when nothing matches.
+    (`from_hub(path_or_id, name)`). `reward_type` relabels Minari goal-conditioned data's rewards, `hindsight`
+    its goals (see `from_minari`). Returns the episode dataset; raises FileNotFoundError when nothing matches.
     """
     path = Path(path_or_id)
     if (path / "dataset_info.json").is_file() and (path / "state.json").is_file():
-        if reward_type is not None:
-            raise ValueError(
-                f"{path_or_id}: reward_type applies to Minari datasets, this is a saved episode dataset"
-            )
+        for flag, value in (("reward_type", reward_type), ("hindsight", hindsight)):
+            if value is not None:
+                raise ValueError(f"{path_or_id}: {flag} applies to Minari datasets, this is a saved episode dataset")
         dataset = datasets.load_from_disk(str(path))
         # saved elsewhere, or by hand: checked whole here, as the Minari and hub readers check theirs
         validate_episodes(dataset.with_format("numpy"), source=str(path))
         return dataset
     if (path / "data" / "metadata.json").is_file() or (path / "metadata.json").is_file():
-        return from_minari(path, reward_type=reward_type, progress=progress)
+        return from_minari(path, reward_type=reward_type, progress=progress, hindsight=hindsight)
     if path.is_file() or path.suffix in LOCAL_BUILDERS:
-        if reward_type is not None:
-            raise ValueError(
-                f"{path_or_id}: reward_type applies to Minari datasets, not to D4RL-layout files"
-            )
+        for flag, value in (("reward_type", reward_type), ("hindsight", hindsight)):
+            if value is not None:
+                raise ValueError(f"{path_or_id}: {flag} applies to Minari datasets, not to D4RL-layout files")
         return from_hub(str(path), name, progress=progress)
     try:
-        return from_minari(path_or_id, reward_type=reward_type, progress=progress)
+        return from_minari(path_or_id, reward_type=reward_type, progress=progress, hindsight=hindsight)
     except FileNotFoundError as minari_error:
         if path_or_id.count("/") != 1:
             raise

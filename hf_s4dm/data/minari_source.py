@@ -142,21 +142,47 @@ def _check_whole(dataset: minari.MinariDataset, indices: list[int], source: str)
     return meta
 
 
+HINDSIGHT = ("final",)  # goal relabelling strategies (HER's names): "final" = the goal the episode ended at
+
+
+def hindsight_final(
+    flat: dict[str, np.ndarray], reward_type: RewardType
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """A copy of one goal-conditioned episode (`flat`: observations, achieved_goal, desired_goal of N+1 rows) whose
+    desired goal is the one it achieved at its end (after its last action), HER's "final" strategy: the goal part
+    of every observation is replaced and the N rewards are recomputed for the new goal (`reward_type`). Returns
+    the relabelled (observations, achieved_goal, desired_goal) and the rewards."""
+    goal = flat["achieved_goal"][-1]  # where the episode ended
+    g = goal.shape[-1]
+    desired = np.broadcast_to(goal, flat["desired_goal"].shape).astype(np.float32)
+    observations = flat["observations"].copy()
+    observations[:, -g:] = desired  # the flattened layout ends with the desired goal (flatten_goal_observation)
+    rewards = goal_reward(flat["achieved_goal"][1:], desired[1:], reward_type)
+    return {"observations": observations, "achieved_goal": flat["achieved_goal"], "desired_goal": desired}, rewards
+
+
 def from_minari(
     dataset_or_id: str | os.PathLike | minari.MinariDataset,
     reward_type: RewardType | None = None,
     env_id: str | None = None,
     progress: bool = True,
+    hindsight: str | None = None,
 ) -> datasets.Dataset:
     """Convert a Minari dataset into an episode `datasets.Dataset` (see `episodes.py` for the columns).
 
     `reward_type` ("dense" = −‖achieved − desired‖, seed 001; or "sparse" −1/0) relabels goal-conditioned
     rewards from the goals after each step; None keeps the recorded rewards. `env_id` defaults to the
-    dataset's env spec. Returns the dataset with metadata {env_id, source, reward_type, minari_id, statistics}.
+    dataset's env spec. `hindsight="final"` (goal-conditioned data) follows every episode with a relabelled copy
+    whose desired goal is the one the episode ended at (HER's "final" strategy, for offline data: a random
+    episode is then a demonstration of reaching where it went), rewarded with `reward_type` (default dense);
+    the copy's policy reads "<policy>+hindsight-final" and its episode_id is the original's plus the episode count.
+    Returns the dataset with metadata {env_id, source, reward_type, minari_id, hindsight, statistics}.
     Raises ValueError naming the episode and field for bad data, FileNotFoundError for an unknown id.
     """
     if reward_type not in (None, "dense", "sparse"):
         raise ValueError(f"from_minari: reward_type must be None, 'dense' or 'sparse', got {reward_type!r}")
+    if hindsight not in (None, *HINDSIGHT):
+        raise ValueError(f"from_minari: hindsight must be None or one of {HINDSIGHT}, got {hindsight!r}")
     dataset = open_minari(dataset_or_id)
     dataset_id = dataset.spec.dataset_id
     source = f"minari:{dataset_id}"
@@ -164,6 +190,8 @@ def from_minari(
     goal_conditioned = isinstance(space, gym.spaces.Dict) and set(GOAL_KEYS) <= set(space.keys())
     if reward_type is not None and not goal_conditioned:
         raise ValueError(f"{source}: reward_type={reward_type!r} relabels goal-conditioned (Fetch) data only")
+    if hindsight is not None and not goal_conditioned:
+        raise ValueError(f"{source}: hindsight={hindsight!r} relabels goals, and this dataset has none (Fetch only)")
     if env_id is None and dataset.spec.env_spec is not None:
         env_id = dataset.spec.env_spec.id
     indices = [int(i) for i in dataset.episode_indices]
@@ -201,7 +229,8 @@ def from_minari(
                     flat["achieved_goal"][1:], flat["desired_goal"][1:], reward_type
                 )  # (N,)
             info = meta.get(episode.id, {})
-            yield {
+            policy = info.get("policy") or dataset.storage.metadata.get("algorithm_name")
+            row = {
                 **{k: v[:n] for k, v in flat.items()},  # drop the final observation (no action pairs with it)
                 "actions": episode.actions,
                 "rewards": rewards,
@@ -209,8 +238,15 @@ def from_minari(
                 "truncations": episode.truncations,
                 "episode_id": episode.id,
                 "seed": info.get("seed"),
-                "policy": info.get("policy") or dataset.storage.metadata.get("algorithm_name"),
+                "policy": policy,
             }
+            yield row
+            if hindsight == "final":
+                relabelled, new_rewards = hindsight_final(flat, reward_type or "dense")
+                yield {
+                    **row, **{k: v[:n] for k, v in relabelled.items()}, "rewards": new_rewards,
+                    "episode_id": int(episode.id) + len(indices), "policy": f"{policy}+hindsight-final",
+                }  # fmt: skip
         if n_read != len(indices):
             raise ValueError(
                 f"{source}: {n_read} episodes read, {len(indices)} listed; {dataset.storage.data_path} is "
@@ -227,7 +263,7 @@ def from_minari(
         rows(),
         env_id=env_id,
         source=source,
-        extra_metadata={"minari_id": dataset_id, "reward_type": reward_type or "recorded"},
+        extra_metadata={"minari_id": dataset_id, "reward_type": reward_type or "recorded", "hindsight": hindsight},
     )
 
 

@@ -63,7 +63,8 @@ def resolve_targets(
     """(label, target return) pairs from "high,low", numbers, or a mix ("high,1800").
 
     "high"/"low" are the checkpoint's own `config.target_returns` (what it was trained and validated with) and
-    fall back to the env spec's (seed 000: low = half of high). Numbers are labelled by their value.
+    fall back to the env spec's (seed 000: low = half of high). Numbers are labelled by their value. "start" is
+    the per-start table of a Fetch training run (`StartTargets.of_model`): a target for each episode.
     """
     items = [t.strip() for t in targets.split(",")] if isinstance(targets, str) else list(targets)
     if not items or any(t == "" for t in items):
@@ -76,13 +77,18 @@ def resolve_targets(
     }
     out = []
     for t in items:
+        if isinstance(t, str) and t.lower() == "start":  # each episode's own target from its start (Fetch)
+            from .start_targets import StartTargets
+
+            out.append(("start", StartTargets.of_model(config)))
+            continue
         if isinstance(t, str) and t.lower() in named:
             out.append((t.lower(), named[t.lower()]))
             continue
         try:
             value = float(t)
         except (TypeError, ValueError):
-            raise ValueError(f"--targets: {t!r} is neither high, low nor a number (in {targets!r})") from None
+            raise ValueError(f"--targets: {t!r} is neither high, low, start nor a number (in {targets!r})") from None
         if value != value or value in (float("inf"), float("-inf")):
             raise ValueError(f"--targets: {t!r} is not a finite number")
         out.append((f"{value:g}", value))

@@ -31,6 +31,7 @@ import torch
 from ..checks import is_int_at_least
 from ..envs.fetch import flatten_goal_observation
 from ..models.normalization import Normalization
+from .start_targets import StartTargets
 
 _KINDS = {"s4_decision": "s4dm", "decision_transformer": "dt", "behavior_cloning": "bc"}
 DT_DEFAULT_WINDOW = 20  # the DT reference's K, for checkpoints that do not record their context
@@ -118,7 +119,8 @@ class DecisionPolicy:
     `target_return` is the return asked for at the start of an episode (default: the checkpoint's first
     `config.target_returns`, the high target it was validated with), or a callable that maps the first
     (unnormalised, flattened) observations (B, state_dim) of an episode to B targets, one per copy: a
-    `StartTargets` asks each start for what the data earned from starts like it (goal tasks). `state_mean`, `state_std`, `return_scale`
+    `StartTargets` asks each start for what the data earned from starts like it (goal tasks); "start" is the
+    table the checkpoint's training run recorded (`config.start_targets`, Fetch). `state_mean`, `state_std`, `return_scale`
     replace the checkpoint's statistics; a checkpoint without them needs them here (ValueError otherwise).
     `context`: "auto" (the training context, `auto_context`), "recurrent", or K for a K-step window.
     """
@@ -126,7 +128,7 @@ class DecisionPolicy:
     def __init__(
         self,
         model: torch.nn.Module,
-        target_return: float | Callable[[np.ndarray], np.ndarray] | None = None,
+        target_return: float | str | Callable[[np.ndarray], np.ndarray] | None = None,
         *,
         state_mean: Sequence[float] | None = None,
         state_std: Sequence[float] | None = None,
@@ -145,6 +147,8 @@ class DecisionPolicy:
                     "target_returns; pass target_return=... (the return to ask the policy for)"
                 )
             target_return = float(targets[0])
+        if isinstance(target_return, str) and target_return == "start":
+            target_return = StartTargets.of_model(config)
         # a callable target is read at an episode's first observation (`act`); `target_return` is then None
         self.target_fn = target_return if callable(target_return) else None
         self.target_return = None if self.target_fn is not None else float(target_return)

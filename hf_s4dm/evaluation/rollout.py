@@ -34,6 +34,7 @@ from ..checks import is_int_at_least
 from ..envs.make import make_env
 from ..envs.specs import get_spec, normalized_score, seed_normalized_score
 from .policy import DecisionPolicy, auto_context, check_context, model_kind
+from .start_targets import StartTargets
 
 logger = logging.getLogger(__name__)
 
@@ -289,7 +290,8 @@ def evaluate(
     """Roll out `model` for `n_episodes` seeded episodes (seed + i) at once; returns the records and aggregates.
 
     `env_id` defaults to the checkpoint's `config.env_id`, `target_return` to its first `target_returns` entry or
-    the spec's high target; a callable `target_return` (a `StartTargets`) gives each copy its own target from its
+    the spec's high target; a callable `target_return` (a `StartTargets`, or "start" for the table the
+    checkpoint's training run recorded) gives each copy its own target from its
     first observation (recorded in `EpisodeRecord.target_return`; the result's `target_return` is their mean). `context`: "auto" (the training context: see `auto_context`),
     "recurrent", or an int K for a K-step window. `num_threads` bounds torch's intra-op threads during the
     rollout (None: leave as is): per-step model calls work on tiny tensors, where thread synchronisation costs
@@ -323,6 +325,8 @@ def evaluate(
     if context == "auto":
         context = auto_context(config, kind)
     check_context(context, kind, where="evaluate")
+    if isinstance(target_return, str) and target_return == "start":
+        target_return = StartTargets.of_model(config)
     if target_return is None:
         targets = getattr(config, "target_returns", None)
         target_return = float(targets[0]) if targets else spec.target_return_high

@@ -11,6 +11,7 @@ closest.
 
     targets = StartTargets.from_dataset("hf_s4dm/fetchpush/expert-1000ep-s0-0d3c26fb-v0")
     evaluate(model, target_return=targets)          # each copy's target from its first observation
+    evaluate(model, target_return="start")          # the table its training run recorded (config.start_targets)
 
 The table is computed once, on a grid of start distances, and read by linear interpolation (flat beyond the
 data's range). A `StartTargets` is a callable from a batch of flattened Fetch observations (observation ⊕
@@ -74,6 +75,28 @@ class StartTargets:
         return cls(grid, returns, float(quantile), neighbours, goal_dim, source)
 
     @classmethod
+    def from_episodes(
+        cls, episodes, quantile: float = 0.9, neighbours: int = 50, source: str = ""
+    ) -> StartTargets:
+        """The table of an episode `datasets.Dataset` with goal columns (`achieved_goal`, `desired_goal`), from its
+        recorded rewards. Raises ValueError for a dataset without them."""
+        missing = [c for c in ("achieved_goal", "desired_goal") if c not in episodes.column_names]
+        if missing:
+            raise ValueError(
+                f"StartTargets{f' ({source})' if source else ''}: the episodes have no {' / '.join(missing)} "
+                "column; start-dependent targets are for goal tasks (Fetch)"
+            )
+        starts, returns, goal_dim = [], [], 3
+        for episode in episodes.select_columns(["achieved_goal", "desired_goal", "rewards"]).with_format(
+            "numpy"
+        ):
+            achieved, desired = episode["achieved_goal"], episode["desired_goal"]
+            goal_dim = achieved.shape[-1]
+            starts.append(float(goal_distance(achieved[0], desired[0])))
+            returns.append(float(np.sum(episode["rewards"])))
+        return cls.from_starts(np.array(starts), np.array(returns), quantile, neighbours, goal_dim, source)
+
+    @classmethod
     def from_dataset(
         cls, path_or_id: str, quantile: float = 0.9, neighbours: int = 50, reward_type: str | None = None
     ) -> StartTargets:
@@ -84,21 +107,38 @@ class StartTargets:
         from ..data.load import load_episodes
 
         dataset = load_episodes(path_or_id, reward_type=reward_type, progress=False)
-        missing = [c for c in ("achieved_goal", "desired_goal") if c not in dataset.column_names]
-        if missing:
+        return cls.from_episodes(dataset, quantile, neighbours, source=str(path_or_id))
+
+    def to_config(self, config) -> None:
+        """Record the table in a model config (`config.start_targets`), so `target_return="start"` finds it."""
+        config.start_targets = {
+            "distances": [float(x) for x in self.distances], "returns": [float(x) for x in self.returns],
+            "quantile": self.quantile, "neighbours": self.neighbours, "goal_dim": self.goal_dim, "source": self.source,
+        }  # fmt: skip
+
+    @classmethod
+    def from_config(cls, config) -> StartTargets | None:
+        """The table a training run recorded in `config.start_targets` (see `to_config`), or None."""
+        table = getattr(config, "start_targets", None)
+        if not table:
+            return None
+        return cls(
+            np.asarray(table["distances"], dtype=np.float64), np.asarray(table["returns"], dtype=np.float64),
+            float(table["quantile"]), int(table["neighbours"]), int(table.get("goal_dim", 3)), table.get("source", ""),
+        )  # fmt: skip
+
+    @classmethod
+    def of_model(cls, config) -> StartTargets:
+        """`from_config`, or a ValueError that says how to get a table for a checkpoint without one."""
+        found = cls.from_config(config)
+        if found is None:
+            name = getattr(config, "_name_or_path", None) or type(config).__name__
             raise ValueError(
-                f"StartTargets.from_dataset({path_or_id!r}): the episodes have no {' / '.join(missing)} column; "
-                "start-dependent targets are for goal tasks (Fetch)"
+                f"{name}: target 'start' needs the per-start table a Fetch training run records in "
+                "config.start_targets, and this checkpoint has none (trained before it, or not on goal data); pass "
+                "target_return=StartTargets.from_dataset(<its training dataset>) instead"
             )
-        starts, returns, goal_dim = [], [], 3
-        for episode in dataset.with_format("numpy"):
-            achieved, desired = episode["achieved_goal"], episode["desired_goal"]
-            goal_dim = achieved.shape[-1]
-            starts.append(float(goal_distance(achieved[0], desired[0])))
-            returns.append(float(np.sum(episode["rewards"])))
-        return cls.from_starts(
-            np.array(starts), np.array(returns), quantile, neighbours, goal_dim, str(path_or_id)
-        )
+        return found
 
     def start_distance(self, observations: np.ndarray) -> np.ndarray:
         """(B,) goal distances of a batch of flattened goal observations (B, state_dim): the last `goal_dim`

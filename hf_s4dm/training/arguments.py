@@ -105,6 +105,10 @@ class DataArguments:
         metadata={"help": "accept an --env_id other than the environment the dataset was recorded in"},
     )
     reward_type: str | None = field(default=None, metadata={"help": "Fetch: relabel rewards dense | sparse"})
+    hindsight: str | None = field(
+        default=None,
+        metadata={"help": "Fetch: add a copy of each episode relabelled to the goal it reached (final; HER's)"},
+    )
     context_length: int = field(
         default=20, metadata={"help": "K steps per segment; 0 = whole episodes (S4DM)"}
     )
@@ -187,6 +191,10 @@ class SearchArguments:
     )
     hp_storage: str | None = field(
         default=None, metadata={"help": "optuna storage URL (default: sqlite in output_dir; reruns resume)"}
+    )
+    hp_trials: int = field(
+        default=0,
+        metadata={"help": "run at most this many grid points now (0: all that are left); a rerun resumes the rest"},
     )
 
 
@@ -286,6 +294,8 @@ def check_data_flags(data_args: DataArguments) -> None:
 
     if data_args.reward_type not in (None, "dense", "sparse"):
         raise ValueError(f"--reward_type must be dense or sparse, got {data_args.reward_type!r}")
+    if data_args.hindsight not in (None, "final"):
+        raise ValueError(f"--hindsight must be final (HER's final-goal relabelling), got {data_args.hindsight!r}")
     if data_args.padding_side not in PADDING_SIDES:
         raise ValueError(f"--padding_side must be one of {', '.join(PADDING_SIDES)}, got {data_args.padding_side!r}")
     if data_args.sampling not in SAMPLINGS:

@@ -31,6 +31,7 @@ from transformers import TrainingArguments, set_seed
 
 from ..data import DecisionTrajectoryCollator, episodes_fingerprint, get_metadata, load_episodes, summarize
 from ..envs.specs import get_spec
+from ..evaluation.start_targets import StartTargets
 from ..hub.push import check_push_access
 from ..models.normalization import Normalization
 from . import hp_search
@@ -117,6 +118,8 @@ def setup_logging(training_args: TrainingArguments) -> None:
 def main(argv: list[str] | None = None) -> dict:
     model_args, data_args, eval_args, training_args, search_args = parse_args(argv)
     space = hp_search.parse_space(search_args.hp_space) if search_args.hp_search else None
+    if search_args.hp_trials < 0:
+        raise ValueError(f"--hp_trials must be >= 0 (0: every grid point left), got {search_args.hp_trials}")
     setup_logging(training_args)
     check_arguments(model_args, data_args, eval_args)
     if training_args.push_to_hub:
@@ -149,6 +152,7 @@ def train(model_args, data_args, eval_args, training_args, search_args, space) -
         data_args.dataset_config,
         reward_type=data_args.reward_type,
         progress=training_args.process_index == 0,
+        hindsight=data_args.hindsight,
     )
     summary = summarize(episodes)
     logger.info(
@@ -236,6 +240,13 @@ def train(model_args, data_args, eval_args, training_args, search_args, space) -
         else list(spec.target_returns)
     )
 
+    # Fetch: the training episodes' returns by start goal distance, for a target per episode (StartTargets)
+    start_targets = None
+    if spec.family == "fetch" and "achieved_goal" in train_episodes.column_names and len(train_episodes) > 1:
+        start_targets = StartTargets.from_episodes(
+            train_episodes, neighbours=min(50, len(train_episodes)), source=str(dataset_id)
+        )
+
     def new_model(overrides: dict | None = None):
         """A fresh model (or the warm start) with the run's statistics and targets; `overrides` = a search trial's
         model fields."""
@@ -256,6 +267,8 @@ def train(model_args, data_args, eval_args, training_args, search_args, space) -
             m = build_model(replace(model_args, **(overrides or {})), state_dim, act_dim, max_ep_len, max_length)
         collator.write_to_config(m.config)
         m.config.target_returns = targets
+        if start_targets is not None:
+            start_targets.to_config(m.config)  # target "start": each episode's own target (Fetch)
         return m
 
     model = new_model()
@@ -301,7 +314,7 @@ def train(model_args, data_args, eval_args, training_args, search_args, space) -
     )
 
     if space:
-        return run_search(trainer, space, training_args.output_dir, search_args.hp_storage)
+        return run_search(trainer, space, training_args.output_dir, search_args.hp_storage, search_args.hp_trials)
 
     # ---------------------------------------------------------------- train
     identity = run_identity(dataset_identity(dataset_id, data_args, episodes), model.config)
@@ -353,16 +366,20 @@ def train(model_args, data_args, eval_args, training_args, search_args, space) -
     return {}
 
 
-def run_search(trainer: DecisionTrainer, space: dict, output_dir: str, storage: str | None) -> dict:
-    """`Trainer.hyperparameter_search` over the grid `space` (the points not finished yet), then the table."""
+def run_search(
+    trainer: DecisionTrainer, space: dict, output_dir: str, storage: str | None, max_trials: int = 0
+) -> dict:
+    """`Trainer.hyperparameter_search` over the grid `space` (the points not finished yet, at most `max_trials` of
+    them when > 0), then the table."""
     kwargs = hp_search.study_kwargs(space, output_dir, storage)
     todo = hp_search.remaining_trials(space, kwargs)
     logger.info("grid search: %d of %d points to go (study %s)", todo, hp_search.grid_size(space), kwargs["storage"])
-    if todo:
+    now = min(todo, max_trials) if max_trials > 0 else todo
+    if now:
         trainer.hyperparameter_search(
             hp_space=hp_search.hp_space_fn(space),
             compute_objective=hp_search.objective,
-            n_trials=todo,
+            n_trials=now,
             direction="maximize",
             backend="optuna",
             **kwargs,
@@ -380,6 +397,7 @@ def dataset_identity(dataset_id: str, data_args: DataArguments, episodes) -> dic
         "id": dataset_id,
         "config": data_args.dataset_config,
         "reward_type": data_args.reward_type,
+        "hindsight": data_args.hindsight,
         "fingerprint": episodes_fingerprint(episodes),
         "episodes": len(episodes),
     }
