@@ -207,7 +207,7 @@ def test_bad_inputs_say_what_is_wrong(runs, tmp_path):
     with pytest.raises(ValueError, match="not a file written by `hf-s4dm evaluate`"):
         write_report([not_eval], tmp_path / "rep")
     config = json.loads((runs["dt-seed0"] / "config.json").read_text())
-    with pytest.raises(ValueError, match="'medium' is neither high, low nor a number"):
+    with pytest.raises(ValueError, match="'medium' is neither high, low, start nor a number"):
         resolve_targets("high,medium", argparse.Namespace(**config), "Hopper-v5")
     with pytest.raises(ValueError, match="--episodes"):
         evaluate_checkpoints([runs["dt-seed0"]], n_episodes=0)
