@@ -7,7 +7,9 @@ is then out of the data for most starts: −3 asks a start 0.35 m away for twice
 there. A return-conditioned model that listens to its target (S4DM does; the stock Decision Transformer much
 less) acts worse for it. `StartTargets` asks each episode instead for a return the data shows is possible
 from its start: the `quantile` of the returns of the `neighbours` data episodes whose first goal distance is
-closest.
+closest. That suits data near the best behaviour (expert Push: S4DM 77 → 89 % success, README); on data a model can
+surpass it asks for too little (random Reach: S4DM 100 → 37 %, as it earns what it is asked), so it is an option
+beside the constant targets, not the default.
 
     targets = StartTargets.from_dataset("hf_s4dm/fetchpush/expert-1000ep-s0-0d3c26fb-v0")
     evaluate(model, target_return=targets)          # each copy's target from its first observation
