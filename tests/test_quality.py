@@ -150,3 +150,31 @@ def test_a_dataset_another_sweep_is_building_is_taken_last(tmp_path, monkeypatch
     assert ensure_datasets({held, free}) == [free, held]  # sorted, `held` would have come first
     thread.join()
     assert (held_path / "data").is_dir() and not reference_dataset_busy(*held)
+
+
+def test_the_per_start_table_pairs_each_runs_two_rechecks(tmp_path):
+    """The report's per-start section pairs a run's constant-target recheck with its per-start one (same episodes)
+    and recounts success and returns from the rows; a per-start row without its constant twin is left out."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.quality import start_target_section
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for run, target in (("fetchpush-expert-s4dm-s0", -3.0), ("fetchpush-expert-dt-s0", None)):
+        const = {"name": f"{run}-e20-s20000", "run": run, "target": target, "success": list(rng.random(20) < 0.7),
+                 "returns": list(rng.normal(-4, 1, 20))}  # fmt: skip
+        start = {"name": f"{run}-e20-s20000-tstart-q0.9", "run": run, "target": "start q0.9 of 50 nearest",
+                 "success": list(rng.random(20) < 0.9), "returns": list(rng.normal(-3, 1, 20)),
+                 "episode_targets": list(rng.normal(-2.7, 0.5, 20))}  # fmt: skip
+        rows += [start] if target is None else [const, start]
+    rows = [{k: (bool(x) if isinstance(x, np.bool_) else x) for k, x in r.items()} for r in rows]
+    (tmp_path / "recheck.jsonl").write_text("".join(json.dumps(r, default=float) + "\n" for r in rows))
+    lines = start_target_section(tmp_path)
+    body = [line for line in lines if line.startswith("| push |")]
+    assert len(body) == 1  # DT's per-start row has no constant twin
+    const, start = rows[0], rows[1]
+    assert body[0] == (
+        f"| push | expert | S4DM | {100 * np.mean(const['success']):.0f} % (-3) | {100 * np.mean(start['success']):.0f} % | "
+        f"{np.mean(start['episode_targets']):.2f} | {np.mean(const['returns']):.2f} / {np.mean(start['returns']):.2f} |"
+    )
+    assert start_target_section(tmp_path / "nothing") == []
