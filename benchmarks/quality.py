@@ -590,10 +590,16 @@ def variants_section(rows: list[dict]) -> list[str]:
         return []
     lines = ["## Variants", "", "Runs with other `examples/train.py` arguments than their suite's (`--variant`); "
              "they take no part in the tables above.", "",
-             "| run | arguments | lr | last return (high target) | wall s |", "|---|---|---:|---:|---:|"]  # fmt: skip
+             "| run | arguments | lr | last return (high target) | Fetch: success in 50 steps, each evaluation | wall s |",
+             "|---|---|---:|---:|---|---:|"]  # fmt: skip
     for r in variants:
         extra = " ".join(r.get("extra") or []) or r.get("note", "")
-        lines.append(f"| {r['name']} | {extra} | {r['learning_rate']:g} | {last_return(r):.0f} | {r['wall_s']:.0f} |")
+        fetch = r["name"].startswith("fetch")
+        success = (
+            " / ".join(f"{100 * v:.0f} %" for _, v, _, _ in curve([r], value=success_within(50))) if fetch else "—"
+        )
+        ret = f"{last_return(r):.2f}" if fetch else f"{last_return(r):.0f}"
+        lines.append(f"| {r['name']} | {extra} | {r['learning_rate']:g} | {ret} | {success} | {r['wall_s']:.0f} |")
     return lines + [""]
 
 
