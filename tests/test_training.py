@@ -438,6 +438,11 @@ def test_grid_search_through_the_trainer_resumes_and_tabulates(minari_dir, tmp_p
     assert sorted((t.params["learning_rate"], t.params["d_state"]) for t in trials) == [
         (1e-3, 8), (1e-3, 16), (1e-2, 8), (1e-2, 16)
     ]  # fmt: skip
+    # each trial trained its own model: at one learning rate, d_state 8 and 16 end apart (the Trainer builds the
+    # model before it asks the trial for its parameters; a model_init that read none trained one model twice)
+    for lr in (1e-3, 1e-2):
+        a, b = (t.value for t in trials if t.params["learning_rate"] == lr)
+        assert a != b
     rows = [json.loads(x) for x in (out / "rollouts.jsonl").read_text().splitlines()]
     table = (out / "hp_search.md").read_text()
     for t in trials:  # the objective is the trial's own last high-target evaluation, D4RL-normalised

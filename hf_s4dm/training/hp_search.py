@@ -61,9 +61,20 @@ def hp_space_fn(space: dict[str, list]):
     return hp_space
 
 
-def model_overrides(trial) -> dict[str, Any]:
-    """The model fields of a trial's parameters (None for the Trainer's first, trial-less `model_init`)."""
-    params = getattr(trial, "params", None) or {}
+def model_overrides(trial, space: dict[str, list] | None = None) -> dict[str, Any]:
+    """The model fields of a trial's parameters ({} for the Trainer's first, trial-less `model_init`).
+
+    `Trainer.train` (transformers 5) calls `model_init(trial)` before it asks the trial for its parameters
+    (`_hp_search_setup` → `hp_space(trial)`), so an optuna trial holds none yet: with `space`, they are suggested
+    here first. Optuna gives a name the same value however often it is suggested, so the Trainer's own
+    `hp_space` call later gets the same point, and the model and the training arguments agree.
+    """
+    if trial is None:
+        return {}
+    if space is not None and hasattr(trial, "suggest_categorical"):
+        params = hp_space_fn(space)(trial)
+    else:
+        params = trial if isinstance(trial, dict) else (getattr(trial, "params", None) or {})
     return {k: v for k, v in params.items() if k in MODEL_KEYS}
 
 

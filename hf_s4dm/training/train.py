@@ -265,6 +265,9 @@ def train(model_args, data_args, eval_args, training_args, search_args, space) -
             logger.info("initialised from %s (architecture, weights, state normalisation)", model_args.init_from)
         else:
             m = build_model(replace(model_args, **(overrides or {})), state_dim, act_dim, max_ep_len, max_length)
+            if overrides:
+                n = sum(p.numel() for p in m.parameters())
+                logger.info("search trial model: %s, %s parameters", overrides, f"{n:,}")
         collator.write_to_config(m.config)
         m.config.target_returns = targets
         if start_targets is not None:
@@ -299,7 +302,7 @@ def train(model_args, data_args, eval_args, training_args, search_args, space) -
     # DecisionTrainer.create_model_card renders the project's RL card for it.
     # A search builds a fresh model per trial (its model fields from the trial); a plain run trains `model`.
     model_or_init = (
-        {"model_init": lambda trial: new_model(hp_search.model_overrides(trial))} if space else {"model": model}
+        {"model_init": lambda trial: new_model(hp_search.model_overrides(trial, space))} if space else {"model": model}
     )
     trainer = DecisionTrainer(
         **model_or_init,
