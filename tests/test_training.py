@@ -494,6 +494,13 @@ def test_a_fetch_run_records_its_start_targets(minari_dir, tmp_path):
         env.close()
     np.testing.assert_allclose([e.target_return for e in result.episodes], recorded(np.stack(firsts)))
     assert [label for label, _ in resolve_targets("high,start", model.config, "FetchReach-v4")] == ["high", "start"]
+    from hf_s4dm.evaluation import evaluate_checkpoints
+
+    doc = evaluate_checkpoints([out], n_episodes=2, targets="high,start", seed=7, max_episode_steps=3, progress=False)
+    high, start = doc["results"]
+    assert (high["target"], high["target_rule"], start["target"]) == ("high", None, "start")
+    assert start["target_rule"] == "start q0.9 of 12 nearest"
+    assert [e["target_return"] for e in start["episodes"]] == pytest.approx(list(recorded(np.stack(firsts))))
     model.config.start_targets = None  # as a checkpoint from before the table, or from data without goals
     with pytest.raises(ValueError, match="config.start_targets.*StartTargets.from_dataset"):
         evaluate(model, n_episodes=1, target_return="start", progress=False)
