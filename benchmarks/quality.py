@@ -51,6 +51,13 @@ LR_DATASET = "hopper-medium"
 # Extended upwards while a model's best was the grid's top (session 9: DT 1e-2, then 3e-2 for DT alone).
 LR_GRID = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2)
 DEFAULT_LR = {"s4dm": 1e-3, "dt": 1e-3, "bc": 1e-3}
+# Fetch has its own search (session 14): on PickAndPlace expert, S4DM at the hopper-medium choice 3e-3 fell from
+# 92 % success at step 500 to 78 % at 2000, at 1e-3 it rose to 89 %. One Fetch dataset, seed 0, the fetch
+# suite's protocol, each model over the grid; the best last-evaluation success within 50 steps (high target,
+# then return) goes to every Fetch run.
+FETCH_LR_DATASET = "fetchpickandplace-expert"
+FETCH_LR_GRID = (3e-4, 1e-3, 3e-3, 1e-2)
+FORMER_FETCH_LR = {"s4dm": 3e-3, "dt": 1e-2, "bc": 3e-3}  # the lr suite's choice, used by Fetch until session 14
 
 # Episodes per dataset: about 50k-120k steps each, the most this 2-core machine builds and trains on in a
 # session (seed 000 used D4RL's 1M medium / 200k-400k medium-replay steps; seed 001 40k Fetch episodes).
@@ -65,7 +72,9 @@ SUITES = {
     "lr": ((LR_DATASET,), 2000, 1000, 10, None, (0,)),
     "mujoco": (MUJOCO, 2000, 500, 10, None, (0, 1, 2)),
     "fetch": (FETCH, 2000, 500, 100, 100, (0, 1, 2)),
+    "fetch-lr": ((FETCH_LR_DATASET,), 2000, 500, 100, 100, (0,)),
 }
+LR_SUITES = {"lr": LR_GRID, "fetch-lr": FETCH_LR_GRID}  # search suite -> its grid
 
 # The seeds' own numbers. Seed 000 Table 1 (D4RL v2 data, max over iterations of the 3-seed mean) and Table 2
 # (% of seed 000's own expert returns, its Table 4); seed 001 Table 2 (DT, best epoch, 100 trials).
@@ -96,7 +105,10 @@ _write_lock = threading.Lock()
 
 # ---------------------------------------------------------------------------------------------------- planning
 def run_name(suite: str, dataset: str, model: str, seed: int, lr: float) -> str:
-    tag = f"-lr{lr:g}" if suite == "lr" else ""
+    """A search run's name carries its rate; so does a Fetch run at a rate other than the one the fetch suite's
+    first runs used (`FORMER_FETCH_LR`, whose names carry none), so that the two never share a name."""
+    former = suite == "fetch" and lr == FORMER_FETCH_LR[model]
+    tag = f"-lr{lr:g}" if suite in LR_SUITES or (suite == "fetch" and not former) else ""
     return f"{dataset}-{model}{tag}-s{seed}"
 
 
@@ -129,14 +141,71 @@ def last_return(row: dict, target_index: int = 0) -> float:
     return float(np.mean([ep["episode_return"] for ep in last["episodes"]]))
 
 
-def learning_rates(rows: list[dict]) -> dict[str, float]:
-    """Each model's best learning rate in the `lr` suite by last-iteration return (`DEFAULT_LR` before it ran)."""
-    lrs = dict(DEFAULT_LR)
+def last_success(row: dict, target_index: int = 0) -> tuple[float, float]:
+    """(success within 50 steps, mean return) of the row's last in-training evaluation at its high target."""
+    evs = [e for e in row["evaluations"] if e["target_index"] == target_index]
+    last = max(evs, key=lambda e: e["step"])
+    value = success_within(50)
+    return float(np.mean([value(ep, last) for ep in last["episodes"]])), last_return(row, target_index)
+
+
+def _searches_fetch(row: dict) -> bool:
+    """A run of the Fetch search: the fetch-lr suite's, or the fetch suite's own seed-0 run of the search dataset
+    (the same protocol and data at the suite's former rate)."""
+    return row["suite"] == "fetch-lr" or (
+        row["suite"] == "fetch" and row["dataset"] == FETCH_LR_DATASET and row["seed"] == 0
+    )
+
+
+def learning_rates(rows: list[dict], suite: str = "mujoco") -> dict[str, float]:
+    """Each model's learning rate for `suite`: its best in the `lr` suite by last-iteration return (`DEFAULT_LR`
+    before it ran); for Fetch, its best in the `fetch-lr` search by last-evaluation success within 50 steps once
+    that search has every rate of `FETCH_LR_GRID` for the model (KeyError-free: a model whose search is begun but
+    unfinished maps to None, and the fetch suite leaves its runs for later)."""
+    lrs: dict[str, float | None] = dict(DEFAULT_LR)
     for model in MODELS:
         searched = [r for r in rows if r["suite"] == "lr" and r["model"] == model]
         if searched:
             lrs[model] = max(searched, key=last_return)["learning_rate"]
+    if suite.split("-")[0] == "fetch" and suite != "fetch-lr":
+        for model in MODELS:
+            if not any(r["suite"] == "fetch-lr" and r["model"] == model for r in rows):
+                continue  # no Fetch search for this model: the lr suite's rate, as before it existed
+            searched = [r for r in rows if _searches_fetch(r) and r["model"] == model]
+            have = {r["learning_rate"] for r in searched}
+            lrs[model] = max(searched, key=last_success)["learning_rate"] if have >= set(FETCH_LR_GRID) else None
     return lrs
+
+
+def run_key(row: dict) -> tuple:
+    """What makes two runs the same run: suite, data, model, seed, learning rate, steps."""
+    return (row["suite"], row["dataset"], row["model"], row["seed"], float(row["learning_rate"]), row["max_steps"])
+
+
+def done_keys(rows: list[dict]) -> set[tuple]:
+    """The run keys the rows cover. A Fetch search run and the fetch suite's seed-0 run of the search dataset at
+    the same rate are one run (`_searches_fetch`), so neither suite trains it twice."""
+    keys = set()
+    for r in rows:
+        keys.add(run_key(r))
+        if _searches_fetch(r):
+            keys |= {run_key({**r, "suite": s}) for s in ("fetch", "fetch-lr")}
+    return keys
+
+
+def suite_rows(rows: list[dict], suite: str) -> list[dict]:
+    """The rows of `suite`'s tables. For Fetch, each model's runs at its chosen Fetch rate only (runs at a former
+    rate are listed with the variants), and the search's run of the search dataset stands in for the suite's
+    seed-0 run where the suite has none at that rate."""
+    if suite != "fetch":
+        return [r for r in rows if r["suite"] == suite]
+    lrs = learning_rates(rows, "fetch")
+    chosen = [r for r in rows if r["suite"] == "fetch" and r["learning_rate"] == lrs[r["model"]]]
+    have = {run_key(r) for r in chosen}
+    stand_ins = [{**r, "suite": "fetch"} for r in rows
+                 if r["suite"] == "fetch-lr" and r["learning_rate"] == lrs[r["model"]]
+                 and run_key({**r, "suite": "fetch"}) not in have]  # fmt: skip
+    return chosen + stand_ins
 
 
 def plan(args: argparse.Namespace, rows: list[dict]) -> list[dict]:
@@ -147,12 +216,14 @@ def plan(args: argparse.Namespace, rows: list[dict]) -> list[dict]:
     steps = args.max_steps or steps
     every = args.eval_every or every
     episodes = args.eval_episodes or episodes
-    lrs = learning_rates(rows)
+    lrs = learning_rates(rows, args.suite)
     runs = []
     for seed in seeds:
         for dataset in datasets:
             for model in args.models:
-                grid = args.learning_rates or (LR_GRID if args.suite == "lr" else (lrs[model],))
+                grid = args.learning_rates or LR_SUITES.get(args.suite) or (lrs[model],)
+                if grid == (None,):
+                    continue  # its Fetch search is unfinished (`learning_rates`); `sweep` says so
                 for lr in grid:
                     name = run_name(args.suite, dataset, model, seed, lr) + (f"-{args.variant}" if args.variant else "")
                     runs.append(
@@ -354,9 +425,13 @@ def _n_parameters(run_dir: Path) -> int:
 def sweep(args: argparse.Namespace) -> None:
     results = args.out / "results.jsonl"
     rows = read_rows(results)
-    done = {r["name"] for r in rows}
-    todo = [r for r in plan(args, rows) if r["name"] not in done]
-    print(f"{args.suite}: {len(todo)} runs to go ({len(done)} rows in {results})", flush=True)
+    done = done_keys(rows)
+    todo = [r for r in plan(args, rows) if run_key(r) not in done]
+    print(f"{args.suite}: {len(todo)} runs to go ({len(rows)} rows in {results})", flush=True)
+    waiting = [m for m, lr in learning_rates(rows, args.suite).items() if lr is None and m in args.models]
+    if waiting and not args.learning_rates:
+        print(f"{args.suite}: no runs of {', '.join(waiting)} yet: the Fetch learning-rate search is unfinished "
+              f"for them; run python benchmarks/quality.py --suite fetch-lr first", flush=True)  # fmt: skip
     if args.dry_run:
         for r in todo:
             print(r["name"], f"lr {r['learning_rate']:g}, {r['max_steps']} steps, {r['size']} episodes")
@@ -417,9 +492,8 @@ def _cell(points, fn=None, digits=1, pct=False) -> tuple[str, str]:
 
 def _group(rows: list[dict], suite: str) -> dict[tuple[str, str], list[dict]]:
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
-    for r in rows:
-        if r["suite"] == suite:
-            groups[(r["dataset"], r["model"])].append(r)
+    for r in suite_rows(rows, suite):
+        groups[(r["dataset"], r["model"])].append(r)
     return groups
 
 

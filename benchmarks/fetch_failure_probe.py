@@ -1,0 +1,129 @@
+"""How a Fetch run fails: each trial's outcome class, and how far the run's actions are from the scripted expert's
+on the run's own states.
+
+    python benchmarks/fetch_failure_probe.py fetchpickandplace-expert-s4dm-s0 fetchpickandplace-expert-dt-s0 --target -3
+
+Each finished quality-sweep run (`results/quality/runs/NAME`) plays the sweep's evaluation trials (seeds 10000+,
+50 steps each, so its success equals the sweep's at that target) one at a time with `DecisionPolicy`. At every step
+the project's scripted expert (`hf_s4dm.envs.experts`, the policy that wrote the expert datasets) is asked what it
+would do in the same state. That measures the covariate shift a held-out loss cannot see: the loss is taken on
+the expert's own states, this on the states the model drives itself into.
+
+Printed per run:
+- the outcome of each trial: success, the object never moved, held at the end but short of the goal (a stalled
+  carry), moved but not held and short of the goal (for Reach only success / missed);
+- the mean |action − expert action| over the position part, on steps where the gripper holds the object (the
+  expert's own test: object within 2 cm, fingers closed on it) and on the other steps, for successful and failed trials;
+- the ratio of the run's to the expert's position-action size on those holding steps (1 = the expert's speed).
+Writes nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.quality import OUT  # noqa: E402
+
+OUTCOMES = ("success", "never moved the object", "held, short of the goal", "moved, not held, short", "missed")
+HORIZON = 50  # the Fetch tasks' own episode length: the sweep's "success within 50 steps"
+
+
+def play(policy, expert, env, seed: int) -> dict:
+    """One trial: its outcome and, per step, the position-action error against the expert, the two action sizes
+    and whether the gripper held the object."""
+    from hf_s4dm.envs.experts import split_observation
+
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    has_object = expert.spec.env_id != "FetchReach-v4"
+    start = split_observation(obs, expert.spec)
+    reward, success, moved, steps = None, False, 0.0, []
+    for _ in range(HORIZON):
+        o = split_observation(obs, expert.spec)
+        action = policy.act(obs, reward)
+        want = expert.act(o)
+        holding = has_object and bool(np.linalg.norm(o.object_pos - o.grip_pos) < 0.02 and o.gripper_width < 0.06)
+        steps.append((np.abs(action[:3] - want[:3]).mean(), np.abs(action[:3]).mean(), np.abs(want[:3]).mean(), holding))
+        obs, reward, _, _, info = env.step(action)
+        success = success or bool(info.get("is_success"))
+        if has_object:
+            moved = max(moved, float(np.linalg.norm(split_observation(obs, expert.spec).object_pos - start.object_pos)))
+    if success:
+        outcome = "success"
+    elif not has_object:
+        outcome = "missed"
+    elif moved < 0.01:
+        outcome = "never moved the object"
+    else:
+        outcome = "held, short of the goal" if steps[-1][3] else "moved, not held, short"
+    return {"outcome": outcome, "steps": np.array(steps, dtype=np.float64)}
+
+
+def _mean(trials: list[dict], holding: bool, column: int) -> float:
+    rows = [t["steps"][t["steps"][:, 3] == holding, column] for t in trials]
+    rows = [r for r in rows if len(r)]
+    return float(np.concatenate(rows).mean()) if rows else float("nan")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", help="finished Fetch runs (folders under --out/runs)")
+    p.add_argument("--target", type=float, help="the return asked for (default: each run's high target)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=10000, help="first trial seed (10000: the sweep's evaluations)")
+    p.add_argument("--out", type=Path, default=OUT)
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error(f"--episodes must be at least 1, got {args.episodes}")
+    configs = {}
+    for name in args.runs:
+        path = args.out / "runs" / name / "config.json"
+        if not path.is_file():
+            p.error(f"{name}: no {path}; name a finished run (python benchmarks/quality.py rebuilds a missing one)")
+        configs[name] = json.loads(path.read_text())
+        if not configs[name].get("env_id", "").startswith("Fetch"):
+            p.error(f"{name}: trained for {configs[name].get('env_id')!r}, not a Fetch task")
+
+    import torch
+
+    from hf_s4dm.envs.experts import get_expert
+    from hf_s4dm.envs.make import make_env
+    from hf_s4dm.evaluation import DecisionPolicy, load_checkpoint
+
+    torch.set_num_threads(1)
+    print(
+        "| run | target | " + " | ".join(OUTCOMES) + " | error holding (success / failed) | error other (success / failed)"
+        " | speed holding, run / expert |"
+    )
+    print("|---|---:|" + "---:|" * (len(OUTCOMES) + 3))
+    for name in args.runs:
+        env_id = configs[name]["env_id"]
+        policy = DecisionPolicy(load_checkpoint(str(args.out / "runs" / name)), args.target)
+        expert, env = get_expert(env_id), make_env(env_id, flatten=False)
+        trials = [play(policy, expert, env, args.seed + i) for i in range(args.episodes)]
+        env.close()
+        counts = Counter(t["outcome"] for t in trials)
+        won = [t for t in trials if t["outcome"] == "success"]
+        lost = [t for t in trials if t["outcome"] != "success"]
+        speed = _mean(trials, True, 1) / _mean(trials, True, 2)
+        print(
+            f"| {name} | {policy.target_return:g} | "
+            + " | ".join(str(counts.get(k, 0)) for k in OUTCOMES)
+            + f" | {_mean(won, True, 0):.3f} / {_mean(lost, True, 0):.3f} | {_mean(won, False, 0):.3f} / {_mean(lost, False, 0):.3f}"
+            f" | {speed:.2f} |",
+            flush=True,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
