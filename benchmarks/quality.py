@@ -193,13 +193,20 @@ def done_keys(rows: list[dict]) -> set[tuple]:
     return keys
 
 
+def table_rates(rows: list[dict]) -> dict[str, float]:
+    """The rate whose Fetch runs the tables show: the Fetch search's choice, or while a model's search is
+    unfinished, the lr suite's (the rate its runs so far used)."""
+    fetch, before = learning_rates(rows, "fetch"), learning_rates(rows)
+    return {m: before[m] if lr is None else lr for m, lr in fetch.items()}
+
+
 def suite_rows(rows: list[dict], suite: str) -> list[dict]:
     """The rows of `suite`'s tables. For Fetch, each model's runs at its chosen Fetch rate only (runs at a former
     rate are listed with the variants), and the search's run of the search dataset stands in for the suite's
     seed-0 run where the suite has none at that rate."""
     if suite != "fetch":
         return [r for r in rows if r["suite"] == suite]
-    lrs = learning_rates(rows, "fetch")
+    lrs = table_rates(rows)
     chosen = [r for r in rows if r["suite"] == "fetch" and r["learning_rate"] == lrs[r["model"]]]
     have = {run_key(r) for r in chosen}
     stand_ins = [{**r, "suite": "fetch"} for r in rows
@@ -554,6 +561,20 @@ def mujoco_section(rows: list[dict], out: Path) -> list[str]:
     return lines + norm + figures + [""]
 
 
+def _rates(rows: list[dict]) -> str:
+    fetch, shown = learning_rates(rows, "fetch"), table_rates(rows)
+    searched = {r["model"] for r in rows if r["suite"] == "fetch-lr"}
+    parts = []
+    for m in MODELS:
+        if m not in searched:
+            parts.append(f"{m} {shown[m]:g} (the lr suite's, {LR_DATASET})")
+        elif fetch[m] is None:
+            parts.append(f"{m} {shown[m]:g} (the lr suite's; its Fetch search is unfinished)")
+        else:
+            parts.append(f"{m} {shown[m]:g} (the Fetch search's)")
+    return ", ".join(parts)
+
+
 def fetch_section(rows: list[dict], out: Path) -> list[str]:
     groups = _group(rows, "fetch")
     if not groups:
@@ -563,7 +584,8 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
         "",
         "Success within 0.05 of the goal at some step before 50 / 100 steps over 100 trials, at the best "
         "evaluation (by 50-step success) and the last; mean over seeds; high target, and the last evaluation at "
-        "the low target (twice as far from 0) beside it, as seed 000 shows both. Seed 001: its DT, best epoch.",
+        "the low target (twice as far from 0) beside it, as seed 000 shows both. Seed 001: its DT, best epoch. "
+        f"Learning rates: {_rates(rows)}.",
         "",
         "| Task | Data | Model | Seeds | 50 steps best | 50 steps last | 50 steps last, low target | 100 steps best | "
         "100 steps last | Average return last | Data mean return | Seed 001 DT 50 / 100 |",
@@ -654,16 +676,44 @@ def lr_section(rows: list[dict]) -> list[str]:
         if by_lr:
             cells = [f"{by_lr[lr]:.0f}" if lr in by_lr else "—" for lr in grid]
             lines.append(f"| {m} | " + " | ".join(cells) + f" | {chosen[m]:g} |")
+    return lines + [""] + fetch_lr_section(rows)
+
+
+def fetch_lr_section(rows: list[dict]) -> list[str]:
+    if not any(r["suite"] == "fetch-lr" for r in rows):
+        return []
+    chosen = learning_rates(rows, "fetch")
+    searched = [r for r in rows if _searches_fetch(r)]
+    lines = [
+        f"## Fetch learning-rate search ({FETCH_LR_DATASET}, seed 0)",
+        "",
+        "The fetch suite's protocol (2000 steps, 100 trials at each evaluation). Cells: success within 50 steps at the "
+        "last evaluation, high target (its mean return); the fetch suite's own seed-0 run of this dataset counts at "
+        "its rate. Each model's best (success, then return) goes to every Fetch run once its row is complete.",
+        "",
+        "| Model | " + " | ".join(f"lr {lr:g}" for lr in FETCH_LR_GRID) + " | chosen |",
+        "|---|" + "---|" * (len(FETCH_LR_GRID) + 1),
+    ]
+    for m in MODELS:
+        by_lr = {r["learning_rate"]: last_success(r) for r in searched if r["model"] == m}
+        if by_lr:
+            cells = [f"{100 * by_lr[lr][0]:.0f} % ({by_lr[lr][1]:.2f})" if lr in by_lr else "—" for lr in FETCH_LR_GRID]
+            pick = f"{chosen[m]:g}" if set(by_lr) >= set(FETCH_LR_GRID) else "unfinished"
+            lines.append(f"| {m} | " + " | ".join(cells) + f" | {pick} |")
     return lines + [""]
 
 
 def variants_section(rows: list[dict]) -> list[str]:
-    """Runs made with `--variant` (a suite's runs with other train.py arguments): one line each."""
-    variants = [r for r in rows if r["suite"] not in SUITES]
+    """Runs made with `--variant` (a suite's runs with other train.py arguments), and Fetch runs at a rate the
+    Fetch search did not choose (the `lr` suite's, before that search): one line each."""
+    lrs = table_rates(rows)
+    former = [dict(r, note=f"former Fetch lr (now {lrs[r['model']]:g})") for r in rows
+              if r["suite"] == "fetch" and r["learning_rate"] != lrs[r["model"]]]  # fmt: skip
+    variants = [r for r in rows if r["suite"] not in SUITES] + former
     if not variants:
         return []
-    lines = ["## Variants", "", "Runs with other `examples/train.py` arguments than their suite's (`--variant`); "
-             "they take no part in the tables above.", "",
+    lines = ["## Variants", "", "Runs with other `examples/train.py` arguments than their suite's (`--variant`), and "
+             "Fetch runs at a former learning rate; they take no part in the tables above.", "",
              "| run | arguments | lr | last return (high target) | Fetch: success in 50 steps, each evaluation | wall s |",
              "|---|---|---:|---:|---|---:|"]  # fmt: skip
     for r in variants:

@@ -178,3 +178,58 @@ def test_the_per_start_table_pairs_each_runs_two_rechecks(tmp_path):
         f"{np.mean(start['episode_targets']):.2f} | {np.mean(const['returns']):.2f} / {np.mean(start['returns']):.2f} |"
     )
     assert start_target_section(tmp_path / "nothing") == []
+
+
+def _fetch_row(suite: str, model: str, lr: float, success: int, dataset: str = "fetchpickandplace-expert", seed: int = 0):
+    """A row as the sweep writes it, whose last evaluation succeeds in `success` of 10 trials (first at step 7)."""
+    from benchmarks.quality import run_name
+
+    episodes = [{"episode_return": -1.0 - i, "first_success_step": 7 if i < success else None} for i in range(10)]
+    evaluations = [{"step": step, "target_index": t, "episodes": episodes if step == 2000 else episodes[::-1][:1]}
+                   for step in (1000, 2000) for t in (0, 1)]  # fmt: skip
+    return {"name": run_name(suite, dataset, model, seed, lr), "suite": suite, "dataset": dataset, "model": model,
+            "seed": seed, "learning_rate": lr, "max_steps": 2000, "evaluations": evaluations, "wall_s": 1.0,
+            "extra": [], "fresh_check": {"equal": True}}  # fmt: skip
+
+
+def test_fetch_runs_take_the_fetch_searchs_rate_once_it_is_complete(tmp_path, capsys):
+    """The Fetch search (suite fetch-lr) sets each model's Fetch rate by last-evaluation success, only once every
+    rate of its grid has a row; the fetch suite's own seed-0 run of the search dataset is one of those rows and
+    is not trained again; the tables show the chosen rate's runs and list the former rate's with the variants."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import quality as q
+
+    former = q.FORMER_FETCH_LR["s4dm"]
+    rows = [_fetch_row("lr", "s4dm", former, 0, "hopper-medium")]  # the lr suite chose `former` for every suite
+    rows += [_fetch_row("fetch", "s4dm", former, 7), _fetch_row("fetch", "s4dm", former, 5, "fetchpush-expert")]
+    rows += [_fetch_row("fetch-lr", "s4dm", lr, s) for lr, s in ((3e-4, 6), (1e-3, 9))]
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    def dry(*argv):
+        q.main(["--out", str(tmp_path), "--models", "s4dm", "--seeds", "0", "--dry-run", *argv])
+        return capsys.readouterr().out
+
+    # 3 of 4 rates (the fetch suite's run at 3e-3 is one): the search lists only 1e-2, Fetch waits for it
+    assert q.learning_rates(rows, "fetch")["s4dm"] is None
+    search = dry("--suite", "fetch-lr")
+    assert "1 runs to go" in search and "fetchpickandplace-expert-s4dm-lr0.01-s0 " in search
+    waiting = dry("--suite", "fetch", "--datasets", "fetchpush-expert")
+    assert "0 runs to go" in waiting and "search is unfinished for them" in waiting
+    assert {r["learning_rate"] for r in q.suite_rows(rows, "fetch")} == {former}  # shown until the search ends
+
+    rows.append(_fetch_row("fetch-lr", "s4dm", 1e-2, 8))
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert q.learning_rates(rows, "fetch")["s4dm"] == 1e-3  # 9 of 10, before 8, 7 and 6
+    assert q.learning_rates(rows)["s4dm"] == former  # MuJoCo's rate does not move
+    todo = dry("--suite", "fetch", "--datasets", "fetchpush-expert", "fetchpickandplace-expert")
+    # the push cell runs again at 1e-3 under a name of its own; the search's run is the pickandplace cell's
+    assert "1 runs to go" in todo and "fetchpush-expert-s4dm-lr0.001-s0 lr 0.001" in todo
+    shown = q.suite_rows(rows, "fetch")
+    assert [(r["dataset"], r["learning_rate"], r["suite"]) for r in shown] == [
+        ("fetchpickandplace-expert", 1e-3, "fetch")
+    ]
+    section = "\n".join(q.fetch_lr_section(rows))
+    assert "| s4dm | 60 % (-5.50) | 90 % (-5.50) | 70 % (-5.50) | 80 % (-5.50) | 0.001 |" in section
+    variants = "\n".join(q.variants_section(rows))
+    assert variants.count("former Fetch lr (now 0.001)") == 2
