@@ -33,7 +33,13 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.quality import OUT  # noqa: E402
 
-OUTCOMES = ("success", "never moved the object", "held, short of the goal", "moved, not held, short", "missed")
+OUTCOMES = (
+    "success",
+    "never moved the object",
+    "held, short of the goal",
+    "moved, not held, short",
+    "missed",
+)
 HORIZON = 50  # the Fetch tasks' own episode length: the sweep's "success within 50 steps"
 
 
@@ -51,12 +57,24 @@ def play(policy, expert, env, seed: int) -> dict:
         o = split_observation(obs, expert.spec)
         action = policy.act(obs, reward)
         want = expert.act(o)
-        holding = has_object and bool(np.linalg.norm(o.object_pos - o.grip_pos) < 0.02 and o.gripper_width < 0.06)
-        steps.append((np.abs(action[:3] - want[:3]).mean(), np.abs(action[:3]).mean(), np.abs(want[:3]).mean(), holding))
+        holding = has_object and bool(
+            np.linalg.norm(o.object_pos - o.grip_pos) < 0.02 and o.gripper_width < 0.06
+        )
+        steps.append(
+            (
+                np.abs(action[:3] - want[:3]).mean(),
+                np.abs(action[:3]).mean(),
+                np.abs(want[:3]).mean(),
+                holding,
+            )
+        )
         obs, reward, _, _, info = env.step(action)
         success = success or bool(info.get("is_success"))
         if has_object:
-            moved = max(moved, float(np.linalg.norm(split_observation(obs, expert.spec).object_pos - start.object_pos)))
+            moved = max(
+                moved,
+                float(np.linalg.norm(split_observation(obs, expert.spec).object_pos - start.object_pos)),
+            )
     if success:
         outcome = "success"
     elif not has_object:
@@ -74,12 +92,42 @@ def _mean(trials: list[dict], holding: bool, column: int) -> float:
     return float(np.concatenate(rows).mean()) if rows else float("nan")
 
 
+def probe(run: Path, env_id: str, target: float | None, episodes: int, seed: int) -> dict:
+    """Play `episodes` trials (seeds `seed`+) of the checkpoint in `run`: the outcome counts, the mean position-action
+    error against the expert while holding and otherwise (successful / failed trials) and the holding speed ratio."""
+    import torch
+
+    from hf_s4dm.envs.experts import get_expert
+    from hf_s4dm.envs.make import make_env
+    from hf_s4dm.evaluation import DecisionPolicy, load_checkpoint
+
+    torch.set_num_threads(1)
+    policy = DecisionPolicy(load_checkpoint(str(run)), target)
+    expert, env = get_expert(env_id), make_env(env_id, flatten=False)
+    try:
+        trials = [play(policy, expert, env, seed + i) for i in range(episodes)]
+    finally:
+        env.close()
+    counts = Counter(t["outcome"] for t in trials)
+    won = [t for t in trials if t["outcome"] == "success"]
+    lost = [t for t in trials if t["outcome"] != "success"]
+    return {
+        "target": policy.target_return,
+        "counts": {k: counts.get(k, 0) for k in OUTCOMES},
+        "error_holding": (_mean(won, True, 0), _mean(lost, True, 0)),
+        "error_other": (_mean(won, False, 0), _mean(lost, False, 0)),
+        "speed_holding": _mean(trials, True, 1) / _mean(trials, True, 2),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", help="finished Fetch runs (folders under --out/runs)")
     p.add_argument("--target", type=float, help="the return asked for (default: each run's high target)")
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=10000, help="first trial seed (10000: the sweep's evaluations)")
+    p.add_argument(
+        "--seed", type=int, default=10000, help="first trial seed (10000: the sweep's evaluations)"
+    )
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args(argv)
     if args.episodes < 1:
@@ -88,38 +136,27 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.runs:
         path = args.out / "runs" / name / "config.json"
         if not path.is_file():
-            p.error(f"{name}: no {path}; name a finished run (python benchmarks/quality.py rebuilds a missing one)")
+            p.error(
+                f"{name}: no {path}; name a finished run (python benchmarks/quality.py rebuilds a missing one)"
+            )
         configs[name] = json.loads(path.read_text())
         if not configs[name].get("env_id", "").startswith("Fetch"):
             p.error(f"{name}: trained for {configs[name].get('env_id')!r}, not a Fetch task")
 
-    import torch
-
-    from hf_s4dm.envs.experts import get_expert
-    from hf_s4dm.envs.make import make_env
-    from hf_s4dm.evaluation import DecisionPolicy, load_checkpoint
-
-    torch.set_num_threads(1)
     print(
-        "| run | target | " + " | ".join(OUTCOMES) + " | error holding (success / failed) | error other (success / failed)"
+        "| run | target | "
+        + " | ".join(OUTCOMES)
+        + " | error holding (success / failed) | error other (success / failed)"
         " | speed holding, run / expert |"
     )
     print("|---|---:|" + "---:|" * (len(OUTCOMES) + 3))
     for name in args.runs:
-        env_id = configs[name]["env_id"]
-        policy = DecisionPolicy(load_checkpoint(str(args.out / "runs" / name)), args.target)
-        expert, env = get_expert(env_id), make_env(env_id, flatten=False)
-        trials = [play(policy, expert, env, args.seed + i) for i in range(args.episodes)]
-        env.close()
-        counts = Counter(t["outcome"] for t in trials)
-        won = [t for t in trials if t["outcome"] == "success"]
-        lost = [t for t in trials if t["outcome"] != "success"]
-        speed = _mean(trials, True, 1) / _mean(trials, True, 2)
+        r = probe(args.out / "runs" / name, configs[name]["env_id"], args.target, args.episodes, args.seed)
         print(
-            f"| {name} | {policy.target_return:g} | "
-            + " | ".join(str(counts.get(k, 0)) for k in OUTCOMES)
-            + f" | {_mean(won, True, 0):.3f} / {_mean(lost, True, 0):.3f} | {_mean(won, False, 0):.3f} / {_mean(lost, False, 0):.3f}"
-            f" | {speed:.2f} |",
+            f"| {name} | {r['target']:g} | "
+            + " | ".join(str(r["counts"][k]) for k in OUTCOMES)
+            + f" | {r['error_holding'][0]:.3f} / {r['error_holding'][1]:.3f}"
+            f" | {r['error_other'][0]:.3f} / {r['error_other'][1]:.3f} | {r['speed_holding']:.2f} |",
             flush=True,
         )
     return 0

@@ -233,3 +233,29 @@ def test_fetch_runs_take_the_fetch_searchs_rate_once_it_is_complete(tmp_path, ca
     assert "| s4dm | 60 % (-5.50) | 90 % (-5.50) | 70 % (-5.50) | 80 % (-5.50) | 0.001 |" in section
     variants = "\n".join(q.variants_section(rows))
     assert variants.count("former Fetch lr (now 0.001)") == 2
+
+
+def test_the_failure_probe_replays_the_sweeps_fetch_trials(tmp_path, monkeypatch):
+    """benchmarks/fetch_failure_probe.py plays the sweep's own evaluation trials: on a tiny real FetchReach expert run,
+    its success count equals the sweep's success within 50 steps at the last evaluation, and every trial falls in
+    exactly one outcome class."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import fetch_failure_probe
+    from benchmarks.quality import last_success
+
+    out = tmp_path / "quality"
+    cmd = [
+        sys.executable, str(ROOT / "benchmarks" / "quality.py"), "--suite", "fetch", "--datasets", "fetchreach-expert",
+        "--models", "bc", "--seeds", "0", "--max-steps", "150", "--eval-every", "150", "--eval-episodes", "6",
+        "--size", "20", "--jobs", "1", "--out", str(out), "--train-args", "--learning_rate 3e-3 --warmup_steps 0",
+    ]  # fmt: skip
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    (row,) = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    result = fetch_failure_probe.probe(out / "runs" / row["name"], "FetchReach-v4", None, 6, 10000)
+    assert sum(result["counts"].values()) == 6
+    assert result["counts"]["success"] == round(6 * last_success(row)[0])
+    assert result["target"] == pytest.approx(row["targets"][0])
+    assert 0 < result["counts"]["success"] < 6, result  # some won and some lost: the count can tell them apart
+    with pytest.raises(SystemExit):
+        fetch_failure_probe.main(["no-such-run", "--out", str(out)])
