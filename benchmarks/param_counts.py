@@ -16,11 +16,11 @@ def count(model) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--state-dim", type=int, default=17)
     parser.add_argument("--act-dim", type=int, default=6)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     dims = {"state_dim": args.state_dim, "act_dim": args.act_dim}
     rows = [
         (

@@ -157,32 +157,34 @@ def test_hopper_medium_is_shipped():
     assert "Hopper-v5" in SHIPPED, f"no Hopper-v5-medium.safetensors in {WEIGHTS_DIR}"
 
 
-@pytest.mark.parametrize("env_id", SHIPPED)
-def test_shipped_actor_acts_without_sb3(env_id):
-    # A fresh interpreter in which importing stable_baselines3 fails: using the weights must not need it.
+def test_shipped_actors_act_without_sb3():
+    # One fresh interpreter in which importing stable_baselines3 fails: using the weights must not need it.
     code = f"""
 import sys
 sys.modules["stable_baselines3"] = None
 import gymnasium as gym, numpy as np
 from hf_s4dm.envs.behavior import load_behavior_policy, list_snapshots
-policy = load_behavior_policy("{env_id}")
-env = gym.make("{env_id}")
-obs, _ = env.reset(seed=0)
-policy.reset(0)
-for _ in range(20):
-    action = policy(obs)
-    assert action.shape == env.action_space.shape and action.dtype == np.float32, action
-    assert env.action_space.contains(action)
-    obs, reward, terminated, truncated, _ = env.step(action)
-    if terminated or truncated:
-        break
-snapshots = list_snapshots("{env_id}")
-assert 1 <= len(snapshots) <= 8 and all(s.step < policy.info.step for s in snapshots), snapshots
-print(policy.info.step, len(snapshots))
+for env_id in {SHIPPED!r}:
+    policy = load_behavior_policy(env_id)
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    policy.reset(0)
+    for _ in range(20):
+        action = policy(obs)
+        assert action.shape == env.action_space.shape and action.dtype == np.float32, (env_id, action)
+        assert env.action_space.contains(action), (env_id, action)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+    snapshots = list_snapshots(env_id)
+    assert 1 <= len(snapshots) <= 8 and all(s.step < policy.info.step for s in snapshots), (env_id, snapshots)
+    print(env_id, policy.info.step, len(snapshots))
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert isinstance(load_behavior_policy(env_id), Policy)
+    assert [line.split()[0] for line in done.stdout.splitlines()] == SHIPPED
+    for env_id in SHIPPED:
+        assert isinstance(load_behavior_policy(env_id), Policy)
 
 
 def test_behavior_command_prints_the_shipped_policies_returns(capsys):

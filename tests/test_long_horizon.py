@@ -221,31 +221,16 @@ def test_evaluate_reports_success_on_delayed_credit():
 
 def test_long_horizon_sweep_records_what_its_runs_measured(tmp_path, monkeypatch):
     """One tiny real run of benchmarks/long_horizon.py: the table's cell is the success recounted from the
-    run's own rollouts.jsonl, and a second invocation resumes instead of re-training."""
+    run's own rollouts.jsonl, and a second invocation resumes instead of re-training. The sweep runs in this
+    process through its command-line entry point; its training is a subprocess, as for a user."""
     import json
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    from benchmarks import long_horizon
+
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    cmd = [
-        sys.executable,
-        str(root / "benchmarks" / "long_horizon.py"),
-        "--horizons",
-        "100",
-        "--seeds",
-        "0",
-        "--models",
-        "s4dm",
-        "--no-graph",
-        "--quick",
-        "--eval-episodes",
-        "6",
-        "--out",
-        str(tmp_path / "out"),
-    ]
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    argv = ["--horizons", "100", "--seeds", "0", "--models", "s4dm", "--no-graph", "--quick", "--eval-episodes",
+            "6", "--out", str(tmp_path / "out")]  # fmt: skip
+    assert long_horizon.main(argv) == 0
     rows = [json.loads(x) for x in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
     assert len(rows) == 1 and rows[0]["model"] == "s4dm" and rows[0]["horizon"] == 100
     run_dir = tmp_path / "out" / "runs" / "DelayedCredit-T100-v0-s4dm-s0"
@@ -256,8 +241,8 @@ def test_long_horizon_sweep_records_what_its_runs_measured(tmp_path, monkeypatch
     table = (tmp_path / "out" / "README.md").read_text()
     assert f"| t = 0 | 100 | s4dm | recurrent | 1 | {success:.2f} | 30 |" in table
     assert (tmp_path / "out" / "long_horizon.png").stat().st_size > 1000
-    again = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    assert len((tmp_path / "out" / "results.jsonl").read_text().splitlines()) == 1, again.stdout
+    long_horizon.main(argv)
+    assert len((tmp_path / "out" / "results.jsonl").read_text().splitlines()) == 1
 
 
 def test_plateau_probe_trains_each_cell_and_tabulates(tmp_path, monkeypatch, capsys):
@@ -299,27 +284,23 @@ def test_long_horizon_s4dm_variants_reach_the_model_config(tmp_path):
     assert not isinstance(built["s4dm-n256-noln"].embed_ln, torch.nn.LayerNorm)
 
 
-def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_path, monkeypatch):
+def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_path, monkeypatch, capsys):
     """s4dm-n256-noln-warm at T = 1000 (--quick): the T = 100 s4dm-n256-noln stage trains once and gets its own
     row, the T = 1000 run starts from its checkpoint (grown embedding, its normalisation), the table shows both
     stages, and a second sweep reuses everything. -stretch's runs differ only in their flags (checked here on
     `curriculum_flags`; what --init_time_scale does to Δ is test_training's)."""
     import json
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
 
     from safetensors.torch import load_file
 
-    root = Path(__file__).resolve().parents[1]
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     out = tmp_path / "out"
-    cmd = [sys.executable, str(root / "benchmarks" / "long_horizon.py"), "--horizons", "1000", "--seeds", "0",
-           "--models", "s4dm-n256-noln-warm", "--no-graph", "--quick", "--eval-episodes",
-           "2", "--out", str(out)]  # fmt: skip
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
+    from benchmarks import long_horizon
+
+    argv = ["--horizons", "1000", "--seeds", "0", "--models", "s4dm-n256-noln-warm", "--no-graph", "--quick",
+            "--eval-episodes", "2", "--out", str(out)]  # fmt: skip
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert long_horizon.main(argv) == 0
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert [(r["model"], r["horizon"]) for r in rows] == [("s4dm-n256-noln", 100), ("s4dm-n256-noln-warm", 1000)]
     first, second = out / "runs" / "DelayedCredit-T100-v0-s4dm-n256-noln-s0", out / "runs" / (
@@ -340,8 +321,10 @@ def test_long_horizon_curriculum_trains_both_stages_and_reuses_the_first(tmp_pat
     ]  # fmt: skip
     table = (out / "README.md").read_text()
     assert "| t = 0 | 1000 | s4dm-n256-noln-warm | recurrent | 1 |" in table and "30 at T = 100, then 30" in table
-    again = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
-    assert len((out / "results.jsonl").read_text().splitlines()) == 2 and "warm start for T=" not in again.stdout
+    capsys.readouterr()
+    long_horizon.main(argv)
+    again = capsys.readouterr().out
+    assert len((out / "results.jsonl").read_text().splitlines()) == 2 and "warm start for T=" not in again
 
     # the read-out diagnostic on the T = 100 checkpoint at T = 1000: one row per Δ scale, on 4 held-out episodes
     from benchmarks import long_horizon_decode

@@ -339,24 +339,20 @@ def test_trust_remote_code_without_hf_s4dm(tmp_path):
     assert auto_map["AutoModel"] == "modeling_s4dm.S4DecisionModel"
 
 
-def test_parameter_count_script_prints_the_three_models():
+def test_parameter_count_script_prints_the_three_models(capsys):
     """benchmarks/param_counts.py prints the seed preset, a DT-sized S4DM and DecisionTransformerModel."""
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    proc = subprocess.run(
-        [sys.executable, os.path.join(root, "benchmarks", "param_counts.py")],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    from benchmarks import param_counts
+
+    param_counts.main([])
+    stdout = capsys.readouterr().out
     dt = DecisionTransformerModel(
         DecisionTransformerConfig(
             state_dim=17, act_dim=6, hidden_size=128, n_layer=3, n_head=1, max_ep_len=4096
         )
     )
     s4 = S4DecisionModel(S4DecisionConfig(state_dim=17, act_dim=6, hidden_size=128, n_layer=3))
-    assert f"{sum(p.numel() for p in dt.parameters()):,}" in proc.stdout
-    assert f"{sum(p.numel() for p in s4.parameters()):,}" in proc.stdout
+    assert f"{sum(p.numel() for p in dt.parameters()):,}" in stdout
+    assert f"{sum(p.numel() for p in s4.parameters()):,}" in stdout
 
 
 def _change_weights(model: S4DecisionModel, how: str, batch: dict[str, torch.Tensor]) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -15,16 +14,20 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch):
+def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch, capsys):
+    # The sweep runs in this process (its trainings and fresh-process checks are subprocesses, as for a user):
+    # each extra interpreter costs ~10 s of imports here, and main(argv) is the command line's own entry point.
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    from benchmarks import quality
+
     out = tmp_path / "quality"
-    cmd = [
-        sys.executable, str(ROOT / "benchmarks" / "quality.py"), "--suite", "mujoco", "--datasets", "hopper-medium",
+    argv = [
+        "--suite", "mujoco", "--datasets", "hopper-medium",
         "--models", "s4dm", "--seeds", "0", "1", "--max-steps", "4", "--eval-every", "2",
         "--eval-episodes", "2", "--size", "3", "--jobs", "2", "--out", str(out),
         "--train-args", "--hidden_size 16 --n_layer 1 --d_state 8 --learning_rate 1e-2 --warmup_steps 0",
     ]  # fmt: skip
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    assert quality.main(argv) == 0
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert sorted(r["name"] for r in rows) == sorted(
         f"hopper-medium-s4dm-s{s}" for s in (0, 1)
@@ -44,11 +47,12 @@ def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch):
     assert f"{np.mean(per_seed):.1f} ± {se:.1f}" in table, table
     assert (out / "returns_hopper-medium.png").stat().st_size > 1000
     assert "2 of 2 runs agree" in table
-    again = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    assert "0 runs to go" in again.stdout
+    capsys.readouterr()
+    quality.main(argv)
+    assert "0 runs to go" in capsys.readouterr().out
     assert len((out / "results.jsonl").read_text().splitlines()) == 2
     (out / "README.md").unlink()
-    subprocess.run([*cmd[:2], "--report-only", "--out", str(out)], check=True, capture_output=True, text=True)
+    quality.main(["--report-only", "--out", str(out)])
     assert (out / "README.md").read_text() == table
 
     # the re-evaluation on fresh episodes: one row, its table recounted from the row, and a rerun skips it
@@ -78,10 +82,12 @@ def test_a_variant_runs_under_its_own_name(tmp_path, capsys):
     """`--variant TAG` runs get names of their own, so a suite run of the same cell is not taken as done."""
     sys_argv = ["--suite", "lr", "--models", "s4dm", "--learning-rates", "3e-3", "--variant", "whole-episode",
                 "--train-args", "--context_length 0", "--out", str(tmp_path), "--dry-run"]  # fmt: skip
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "quality.py"), *sys_argv],
-                          check=True, capture_output=True, text=True)  # fmt: skip
-    assert "hopper-medium-s4dm-lr0.003-s0-whole-episode" in proc.stdout
-    assert "hopper-medium-s4dm-lr0.003-s0 " not in proc.stdout
+    from benchmarks import quality
+
+    quality.main(sys_argv)
+    stdout = capsys.readouterr().out
+    assert "hopper-medium-s4dm-lr0.003-s0-whole-episode" in stdout
+    assert "hopper-medium-s4dm-lr0.003-s0 " not in stdout
 
 
 def test_a_run_is_taken_by_one_sweep_only(tmp_path):
@@ -241,16 +247,16 @@ def test_the_failure_probe_replays_the_sweeps_fetch_trials(tmp_path, monkeypatch
     exactly one outcome class."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     sys.path.insert(0, str(ROOT))
-    from benchmarks import fetch_failure_probe
+    from benchmarks import fetch_failure_probe, quality
     from benchmarks.quality import last_success
 
     out = tmp_path / "quality"
-    cmd = [
-        sys.executable, str(ROOT / "benchmarks" / "quality.py"), "--suite", "fetch", "--datasets", "fetchreach-expert",
+    argv = [
+        "--suite", "fetch", "--datasets", "fetchreach-expert",
         "--models", "bc", "--seeds", "0", "--max-steps", "150", "--eval-every", "150", "--eval-episodes", "6",
         "--size", "20", "--jobs", "1", "--out", str(out), "--train-args", "--learning_rate 3e-3 --warmup_steps 0",
     ]  # fmt: skip
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    assert quality.main(argv) == 0
     (row,) = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     result = fetch_failure_probe.probe(out / "runs" / row["name"], "FetchReach-v4", None, 6, 10000)
     assert sum(result["counts"].values()) == 6
