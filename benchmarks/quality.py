@@ -290,25 +290,51 @@ def ensure_dataset(name: str, size: int) -> tuple[str, dict]:
     return ds.spec.dataset_id, stats
 
 
-def ensure_datasets(items: set[tuple[str, int]]) -> list[tuple[str, int]]:
-    """Build (once) every (dataset, episodes) before any training starts; returns them in the order this process
-    took them. A dataset that another sweep is building now is left for later, so two sweeps started together
-    build two datasets at once instead of one waiting on the other (a fresh machine has all 12 Fetch datasets to
-    build, ~5 min each). When every one left is being built elsewhere, this waits for the first of them."""
+def take_next(todo: list[dict], building: set[tuple[str, int]]) -> dict:
+    """Remove and return the next run to train: the first in `todo` whose dataset no other process is building now
+    and no other job of this sweep is about to build (`building`). Datasets are built when their first run comes,
+    so training starts as soon as the first run's data is there, and two sweeps started together on a fresh machine
+    (12 Fetch datasets to build, 5-10 min each) build two datasets at once instead of one waiting on the other.
+    When every run left needs a dataset being built, the first run is taken (its build is waited on)."""
     from hf_s4dm.data.reference import reference_dataset_busy
 
-    pending, order = sorted(items), []
-    while pending:
-        for item in list(pending):
-            if not reference_dataset_busy(*item):
-                ensure_dataset(*item)  # builds it, or opens it if it is there (or waits if just taken)
-                pending.remove(item)
-                order.append(item)
-        if pending:  # all being built elsewhere: wait for the first (the build lock), then look again
-            item = pending.pop(0)
-            ensure_dataset(*item)
-            order.append(item)
-    return order
+    for i, run in enumerate(todo):
+        item = (run["dataset"], run["size"])
+        if item not in building and not reference_dataset_busy(*item):
+            return todo.pop(i)
+    return todo.pop(0)
+
+
+def run_all(todo: list[dict], jobs: int, results: Path, runs_dir: Path) -> None:
+    """Train `todo` with `jobs` runs at once, in order, except that a run whose dataset is being built elsewhere
+    waits for a later one (`take_next`). A failed run does not stop the others; the first failure is raised at
+    the end."""
+    todo, building, lock, failures = list(todo), set(), threading.Lock(), []
+
+    def worker() -> None:
+        while True:
+            with lock:
+                if not todo:
+                    return
+                run = take_next(todo, building)
+                item = (run["dataset"], run["size"])
+                building.add(item)
+            try:
+                ensure_dataset(*item)  # builds it, opens it, or waits for the process building it
+            finally:
+                with lock:
+                    building.discard(item)
+            try:
+                run_one(run, results, runs_dir)
+            except Exception as exc:  # noqa: BLE001 - reported after the other runs
+                print(f"FAILED {run['name']}: {exc}", file=sys.stderr, flush=True)
+                failures.append(exc)
+
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        for fut in [pool.submit(worker) for _ in range(jobs)]:
+            fut.result()
+    if failures:
+        raise RuntimeError(f"{len(failures)} run(s) failed; the first: {failures[0]}") from failures[0]
 
 
 _FRESH = """
@@ -444,10 +470,7 @@ def sweep(args: argparse.Namespace) -> None:
             print(r["name"], f"lr {r['learning_rate']:g}, {r['max_steps']} steps, {r['size']} episodes")
         return
     args.out.mkdir(parents=True, exist_ok=True)
-    ensure_datasets({(r["dataset"], r["size"]) for r in todo})
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        for fut in [pool.submit(run_one, r, results, args.out / "runs") for r in todo]:
-            fut.result()
+    run_all(todo, args.jobs, results, args.out / "runs")
     report(args.out)
 
 

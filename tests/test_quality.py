@@ -119,25 +119,25 @@ def test_a_run_with_two_rows_counts_once(tmp_path, capsys):
 
 
 def test_a_dataset_another_sweep_is_building_is_taken_last(tmp_path, monkeypatch):
-    """Two sweeps started together build two datasets at once: the one whose build lock another process holds is
-    left for later (not waited on first), then opened once that build ends."""
+    """Two sweeps started together build two datasets at once: a run whose dataset's build lock another process
+    holds waits for a later run (not for the lock), and so does one whose dataset another job of the same sweep
+    is about to build; once only such runs are left, the first is taken and its build waited on."""
     import threading
-    import time
 
     from filelock import FileLock
     from minari.storage import get_dataset_path
 
-    from benchmarks.quality import ensure_datasets
+    from benchmarks.quality import take_next
     from hf_s4dm.data.reference import reference_dataset_busy, reference_dataset_id
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    held, free = ("hopper-medium", 2), ("hopper-medium", 3)
-    held_path, free_path = (get_dataset_path(reference_dataset_id(*item)) for item in (held, free))
+    held, free, other = ("hopper-medium", 2), ("hopper-medium", 3), ("hopper-medium", 4)
+    held_path = get_dataset_path(reference_dataset_id(*held))
     held_path.parent.mkdir(parents=True, exist_ok=True)
     lock = FileLock(str(held_path.parent / f".{held_path.name}.lock"))  # the lock build_reference_dataset takes
     taken, release = threading.Event(), threading.Event()
 
-    def other_sweep():  # holds the build lock of `held` until `free` has been built by the sweep under test
+    def other_sweep():  # holds the build lock of `held` until released
         with lock:
             taken.set()
             release.wait(timeout=30)
@@ -145,17 +145,16 @@ def test_a_dataset_another_sweep_is_building_is_taken_last(tmp_path, monkeypatch
     thread = threading.Thread(target=other_sweep)
     thread.start()
     taken.wait(timeout=10)
-    assert reference_dataset_busy(*held) and not reference_dataset_busy(*free)
-
-    def release_when_free_is_built():
-        while not (free_path / "data").is_dir():
-            time.sleep(0.05)
+    try:
+        assert reference_dataset_busy(*held) and not reference_dataset_busy(*free)
+        runs = [{"name": f"r{i}", "dataset": d, "size": n} for i, (d, n) in enumerate((held, held, other, free))]
+        assert take_next(runs, {other})["name"] == "r3"  # r0, r1: built elsewhere; r2: by this sweep's other job
+        assert take_next(runs, set())["name"] == "r2"
+        assert take_next(runs, set())["name"] == "r0"  # only runs of the held dataset left: the first
+    finally:
         release.set()
-
-    threading.Thread(target=release_when_free_is_built, daemon=True).start()
-    assert ensure_datasets({held, free}) == [free, held]  # sorted, `held` would have come first
-    thread.join()
-    assert (held_path / "data").is_dir() and not reference_dataset_busy(*held)
+        thread.join()
+    assert not reference_dataset_busy(*held)
 
 
 def test_the_per_start_table_pairs_each_runs_two_rechecks(tmp_path):
