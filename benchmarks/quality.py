@@ -58,6 +58,12 @@ DEFAULT_LR = {"s4dm": 1e-3, "dt": 1e-3, "bc": 1e-3}
 FETCH_LR_DATASET = "fetchpickandplace-expert"
 FETCH_LR_GRID = (3e-4, 1e-3, 3e-3, 1e-2)
 FORMER_FETCH_LR = {"s4dm": 3e-3, "dt": 1e-2, "bc": 3e-3}  # the lr suite's choice, used by Fetch until session 14
+# The fetch suite's own examples/train.py arguments per model, beyond the model's defaults (session 16). S4DM's
+# dropout 0.2 (seed 000's, and its default) stalls its PickAndPlace carries: at lr 1e-3 on fetchpickandplace-expert,
+# success within 50 steps at the last evaluation was 89 / 84 % (seeds 0 / 1) at 0.2 and 100 / {s1} % at 0.1, the
+# dropout DT and BC have (fetch_failure_probe.py: held 5-10 cm short at 0.2, none at 0.1). A run with these
+# arguments carries them in its row ("protocol") and its name; the rows without them are listed as variants.
+FETCH_PROTOCOL: dict[str, tuple[str, ...]] = {"s4dm": ("--dropout", "0.1")}
 
 # Episodes per dataset: about 50k-120k steps each, the most this 2-core machine builds and trains on in a
 # session (seed 000 used D4RL's 1M medium / 200k-400k medium-replay steps; seed 001 40k Fetch episodes).
@@ -104,12 +110,23 @@ _write_lock = threading.Lock()
 
 
 # ---------------------------------------------------------------------------------------------------- planning
-def run_name(suite: str, dataset: str, model: str, seed: int, lr: float) -> str:
+def run_name(suite: str, dataset: str, model: str, seed: int, lr: float, protocol: tuple[str, ...] = ()) -> str:
     """A search run's name carries its rate; so does a Fetch run at a rate other than the one the fetch suite's
-    first runs used (`FORMER_FETCH_LR`, whose names carry none), so that the two never share a name."""
+    first runs used (`FORMER_FETCH_LR`, whose names carry none), so that the two never share a name. Protocol
+    arguments (`FETCH_PROTOCOL`) end it, flag and value: `--dropout 0.1` -> `-dropout0.1`."""
     former = suite == "fetch" and lr == FORMER_FETCH_LR[model]
     tag = f"-lr{lr:g}" if suite in LR_SUITES or (suite == "fetch" and not former) else ""
-    return f"{dataset}-{model}{tag}-s{seed}"
+    pairs = zip(protocol[::2], protocol[1::2])
+    return f"{dataset}-{model}{tag}-s{seed}" + "".join(f"-{flag.lstrip('-')}{value}" for flag, value in pairs)
+
+
+def protocol_of(suite: str, model: str) -> tuple[str, ...]:
+    """The train.py arguments `suite`'s protocol gives `model` beyond its defaults (its variants' runs too)."""
+    return FETCH_PROTOCOL.get(model, ()) if suite == "fetch" else ()
+
+
+def _protocol(row: dict) -> tuple[str, ...]:
+    return tuple(row.get("protocol") or ())
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -153,7 +170,7 @@ def _searches_fetch(row: dict) -> bool:
     """A run of the Fetch search: the fetch-lr suite's, or the fetch suite's own seed-0 run of the search dataset
     (the same protocol and data at the suite's former rate)."""
     return row["suite"] == "fetch-lr" or (
-        row["suite"] == "fetch" and row["dataset"] == FETCH_LR_DATASET and row["seed"] == 0
+        row["suite"] == "fetch" and row["dataset"] == FETCH_LR_DATASET and row["seed"] == 0 and not _protocol(row)
     )
 
 
@@ -178,8 +195,9 @@ def learning_rates(rows: list[dict], suite: str = "mujoco") -> dict[str, float]:
 
 
 def run_key(row: dict) -> tuple:
-    """What makes two runs the same run: suite, data, model, seed, learning rate, steps."""
-    return (row["suite"], row["dataset"], row["model"], row["seed"], float(row["learning_rate"]), row["max_steps"])
+    """What makes two runs the same run: suite, data, model, seed, learning rate, steps, protocol arguments."""
+    return (row["suite"], row["dataset"], row["model"], row["seed"], float(row["learning_rate"]), row["max_steps"],
+            _protocol(row))  # fmt: skip
 
 
 def done_keys(rows: list[dict]) -> set[tuple]:
@@ -207,12 +225,24 @@ def suite_rows(rows: list[dict], suite: str) -> list[dict]:
     if suite != "fetch":
         return [r for r in rows if r["suite"] == suite]
     lrs = table_rates(rows)
-    chosen = [r for r in rows if r["suite"] == "fetch" and r["learning_rate"] == lrs[r["model"]]]
+    chosen = [r for r in rows if r["suite"] == "fetch" and not _former(r, lrs)]
     have = {run_key(r) for r in chosen}
     stand_ins = [{**r, "suite": "fetch"} for r in rows
-                 if r["suite"] == "fetch-lr" and r["learning_rate"] == lrs[r["model"]]
+                 if r["suite"] == "fetch-lr" and not _former({**r, "suite": "fetch"}, lrs)
                  and run_key({**r, "suite": "fetch"}) not in have]  # fmt: skip
     return chosen + stand_ins
+
+
+def _former(row: dict, lrs: dict[str, float]) -> str | None:
+    """Why a fetch-suite row is not one of its tables' runs (a former rate or former protocol arguments), or None."""
+    why = []
+    if row["learning_rate"] != lrs[row["model"]]:
+        why.append(f"former Fetch lr (now {lrs[row['model']]:g})")
+    now = protocol_of("fetch", row["model"])
+    if _protocol(row) != now:
+        was = " ".join(_protocol(row)) or "none"
+        why.append(f"former Fetch arguments ({was}; now {' '.join(now) or 'none'})")
+    return "; ".join(why) or None
 
 
 def plan(args: argparse.Namespace, rows: list[dict]) -> list[dict]:
@@ -231,13 +261,16 @@ def plan(args: argparse.Namespace, rows: list[dict]) -> list[dict]:
                 grid = args.learning_rates or LR_SUITES.get(args.suite) or (lrs[model],)
                 if grid == (None,):
                     continue  # its Fetch search is unfinished (`learning_rates`); `sweep` says so
+                protocol = protocol_of(args.suite, model)
                 for lr in grid:
-                    name = run_name(args.suite, dataset, model, seed, lr) + (f"-{args.variant}" if args.variant else "")
+                    name = run_name(args.suite, dataset, model, seed, lr, protocol) + (
+                        f"-{args.variant}" if args.variant else ""
+                    )
                     runs.append(
                         dict(suite=f"{args.suite}-{args.variant}" if args.variant else args.suite, dataset=dataset, model=model, seed=seed, learning_rate=lr,
                              max_steps=steps, eval_every=every, eval_episodes=episodes, eval_horizon=horizon,
                              size=args.size or EPISODES[dataset], batch=args.batch_size,
-                             extra=shlex.split(args.train_args or ""),
+                             extra=shlex.split(args.train_args or ""), protocol=list(protocol),
                              name=name)
                     )  # fmt: skip
     return runs
@@ -255,7 +288,7 @@ def train_argv(run: dict, dataset_id: str, out: Path) -> list[str]:
     ]  # fmt: skip
     if run["eval_horizon"]:
         argv += ["--eval_max_episode_steps", str(run["eval_horizon"])]
-    return argv + own_flags(run["extra"], run["model"])
+    return argv + list(run.get("protocol") or ()) + own_flags(run["extra"], run["model"])
 
 
 def own_flags(extra: list[str], model: str) -> list[str]:
@@ -422,7 +455,7 @@ def run_one(run: dict, results: Path, runs_dir: Path) -> dict | None:
         "env_id": config["env_id"], "dataset_id": dataset_id, "data": data, "targets": targets,
         "n_parameters": _n_parameters(out), "wall_s": round(wall, 1),
         "machine": f"{platform.node()} {os.cpu_count()} cpus", "argv": argv, "code": code,
-        "extra": run["extra"], "evaluations": evaluations,
+        "extra": run["extra"], "protocol": run["protocol"], "evaluations": evaluations,
         "fresh_check": {"step": last_high["step"], "returns": fresh_returns,
                         "equal": [round(x, 6) for x in fresh_returns] == [round(x, 6) for x in in_process]},
     }  # fmt: skip
@@ -598,6 +631,10 @@ def _rates(rows: list[dict]) -> str:
     return ", ".join(parts)
 
 
+def _protocols() -> str:
+    return ", ".join(f"{m} {' '.join(FETCH_PROTOCOL[m])}" for m in MODELS if FETCH_PROTOCOL.get(m)) or "none"
+
+
 def fetch_section(rows: list[dict], out: Path) -> list[str]:
     groups = _group(rows, "fetch")
     if not groups:
@@ -608,7 +645,7 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
         "Success within 0.05 of the goal at some step before 50 / 100 steps over 100 trials, at the best "
         "evaluation (by 50-step success) and the last; mean over seeds; high target, and the last evaluation at "
         "the low target (twice as far from 0) beside it, as seed 000 shows both. Seed 001: its DT, best epoch. "
-        f"Learning rates: {_rates(rows)}.",
+        f"Learning rates: {_rates(rows)}. Arguments beyond each model's defaults: {_protocols()}.",
         "",
         "| Task | Data | Model | Seeds | 50 steps best | 50 steps last | 50 steps last, low target | 100 steps best | "
         "100 steps last | Average return last | Data mean return | Seed 001 DT 50 / 100 |",
@@ -730,8 +767,7 @@ def variants_section(rows: list[dict]) -> list[str]:
     """Runs made with `--variant` (a suite's runs with other train.py arguments), and Fetch runs at a rate the
     Fetch search did not choose (the `lr` suite's, before that search): one line each."""
     lrs = table_rates(rows)
-    former = [dict(r, note=f"former Fetch lr (now {lrs[r['model']]:g})") for r in rows
-              if r["suite"] == "fetch" and r["learning_rate"] != lrs[r["model"]]]  # fmt: skip
+    former = [dict(r, note=_former(r, lrs)) for r in rows if r["suite"] == "fetch" and _former(r, lrs)]
     variants = [r for r in rows if r["suite"] not in SUITES] + former
     if not variants:
         return []
@@ -741,6 +777,7 @@ def variants_section(rows: list[dict]) -> list[str]:
              "|---|---|---:|---:|---|---:|"]  # fmt: skip
     for r in variants:
         extra = " ".join(r.get("extra") or []) or r.get("note", "")
+        extra = "; ".join(x for x in (extra, " ".join(_protocol(r)) if r["suite"] not in SUITES else "") if x)
         fetch = r["name"].startswith("fetch")
         success = (
             " / ".join(f"{100 * v:.0f} %" for _, v, _, _ in curve([r], value=success_within(50))) if fetch else "—"

@@ -3,6 +3,7 @@ in-training evaluations agree with a fresh process, and a second invocation resu
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -185,24 +186,27 @@ def test_the_per_start_table_pairs_each_runs_two_rechecks(tmp_path):
     assert start_target_section(tmp_path / "nothing") == []
 
 
-def _fetch_row(suite: str, model: str, lr: float, success: int, dataset: str = "fetchpickandplace-expert", seed: int = 0):
+def _fetch_row(suite: str, model: str, lr: float, success: int, dataset: str = "fetchpickandplace-expert", seed: int = 0,
+               protocol: tuple[str, ...] = ()):
     """A row as the sweep writes it, whose last evaluation succeeds in `success` of 10 trials (first at step 7)."""
     from benchmarks.quality import run_name
 
     episodes = [{"episode_return": -1.0 - i, "first_success_step": 7 if i < success else None} for i in range(10)]
     evaluations = [{"step": step, "target_index": t, "episodes": episodes if step == 2000 else episodes[::-1][:1]}
                    for step in (1000, 2000) for t in (0, 1)]  # fmt: skip
-    return {"name": run_name(suite, dataset, model, seed, lr), "suite": suite, "dataset": dataset, "model": model,
-            "seed": seed, "learning_rate": lr, "max_steps": 2000, "evaluations": evaluations, "wall_s": 1.0,
-            "extra": [], "fresh_check": {"equal": True}}  # fmt: skip
+    return {"name": run_name(suite, dataset, model, seed, lr, protocol), "suite": suite, "dataset": dataset,
+            "model": model, "seed": seed, "learning_rate": lr, "max_steps": 2000, "evaluations": evaluations,
+            "wall_s": 1.0, "extra": [], "protocol": list(protocol), "fresh_check": {"equal": True}}  # fmt: skip
 
 
-def test_fetch_runs_take_the_fetch_searchs_rate_once_it_is_complete(tmp_path, capsys):
+def test_fetch_runs_take_the_fetch_searchs_rate_once_it_is_complete(tmp_path, capsys, monkeypatch):
     """The Fetch search (suite fetch-lr) sets each model's Fetch rate by last-evaluation success, only once every
     rate of its grid has a row; the fetch suite's own seed-0 run of the search dataset is one of those rows and
-    is not trained again; the tables show the chosen rate's runs and list the former rate's with the variants."""
-    sys.path.insert(0, str(ROOT))
+    is not trained again; the tables show the chosen rate's runs and list the former rate's with the variants.
+    (Without Fetch protocol arguments: those are the next test's.)"""
     from benchmarks import quality as q
+
+    monkeypatch.setattr(q, "FETCH_PROTOCOL", {})
 
     former = q.FORMER_FETCH_LR["s4dm"]
     rows = [_fetch_row("lr", "s4dm", former, 0, "hopper-medium")]  # the lr suite chose `former` for every suite
@@ -238,6 +242,42 @@ def test_fetch_runs_take_the_fetch_searchs_rate_once_it_is_complete(tmp_path, ca
     assert "| s4dm | 60 % (-5.50) | 90 % (-5.50) | 70 % (-5.50) | 80 % (-5.50) | 0.001 |" in section
     variants = "\n".join(q.variants_section(rows))
     assert variants.count("former Fetch lr (now 0.001)") == 2
+
+
+def test_fetch_protocol_arguments_make_runs_of_their_own(tmp_path, capsys, monkeypatch):
+    """A model's Fetch protocol arguments (`FETCH_PROTOCOL`) reach train.py, name the run and key it: a fetch row
+    without them is a former run (listed with the variants, trained again), a row with them fills the cell, and the
+    learning-rate search keeps its own protocol (its rows stand in for DT, not for S4DM)."""
+    from benchmarks import quality as q
+
+    monkeypatch.setattr(q, "FETCH_PROTOCOL", {"s4dm": ("--dropout", "0.1")})
+    rows = [_fetch_row("fetch-lr", m, lr, s) for m in ("s4dm", "dt") for lr, s in zip(q.FETCH_LR_GRID, (6, 9, 7, 8))]
+    rows.append(_fetch_row("fetch", "s4dm", 1e-3, 5, "fetchpush-expert"))  # at the chosen rate, without --dropout
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert q.learning_rates(rows, "fetch") == {"s4dm": 1e-3, "dt": 1e-3, "bc": q.DEFAULT_LR["bc"]}
+
+    q.main(["--out", str(tmp_path), "--suite", "fetch", "--models", "s4dm", "dt", "--seeds", "0", "--datasets",
+            "fetchpush-expert", "fetchpickandplace-expert", "--dry-run"])  # fmt: skip
+    todo = capsys.readouterr().out
+    # S4DM runs both cells again with --dropout 0.1 (the search's PnP run has no --dropout); DT only Push
+    assert "3 runs to go" in todo, todo
+    for name in ("fetchpush-expert-s4dm-lr0.001-s0-dropout0.1", "fetchpickandplace-expert-s4dm-lr0.001-s0-dropout0.1",
+                 "fetchpush-expert-dt-lr0.001-s0 "):  # fmt: skip
+        assert name in todo
+    args = argparse.Namespace(suite="fetch", datasets=["fetchpush-expert"], seeds=[0], max_steps=None,
+                              eval_every=None, eval_episodes=None, models=["s4dm", "dt"], learning_rates=None,
+                              variant=None, size=None, batch_size=64, train_args="--eval_episodes 3")  # fmt: skip
+    s4dm, dt = q.plan(args, rows)
+    argv = q.train_argv(s4dm, "ds", tmp_path)
+    assert argv[argv.index("--dropout") + 1] == "0.1" and argv[-2:] == ["--eval_episodes", "3"]  # train-args last
+    assert "--dropout" not in q.train_argv(dt, "ds", tmp_path)
+
+    assert [r["model"] for r in q.suite_rows(rows, "fetch")] == ["dt"]  # the stand-in; S4DM's cells wait
+    assert "former Fetch arguments (none; now --dropout 0.1)" in "\n".join(q.variants_section(rows))
+    rows.append(_fetch_row("fetch", "s4dm", 1e-3, 10, "fetchpush-expert", protocol=("--dropout", "0.1")))
+    assert [(r["model"], r["dataset"]) for r in q.suite_rows(rows, "fetch")] == [("s4dm", "fetchpush-expert"),
+                                                                                ("dt", "fetchpickandplace-expert")]
+    assert q.run_key(rows[-1]) in q.done_keys(rows) and q.learning_rates(rows, "fetch")["s4dm"] == 1e-3
 
 
 def test_the_failure_probe_replays_the_sweeps_fetch_trials(tmp_path, monkeypatch):
