@@ -60,8 +60,8 @@ FETCH_LR_GRID = (3e-4, 1e-3, 3e-3, 1e-2)
 FORMER_FETCH_LR = {"s4dm": 3e-3, "dt": 1e-2, "bc": 3e-3}  # the lr suite's choice, used by Fetch until session 14
 # The fetch suite's own examples/train.py arguments per model, beyond the model's defaults (session 16). S4DM's
 # dropout 0.2 (seed 000's, and its default) stalls its PickAndPlace carries: at lr 1e-3 on fetchpickandplace-expert,
-# success within 50 steps at the last evaluation was 89 / 84 % (seeds 0 / 1) at 0.2 and 100 / {s1} % at 0.1, the
-# dropout DT and BC have (fetch_failure_probe.py: held 5-10 cm short at 0.2, none at 0.1). A run with these
+# success within 50 steps at the last evaluation was 89 / 84 % (seeds 0 / 1) at 0.2 and 100 / 92 % at 0.1, the
+# dropout DT and BC have (fetch_failure_probe.py, seed 0: carries held 5-10 cm short at 0.2, none at 0.1). A run with these
 # arguments carries them in its row ("protocol") and its name; the rows without them are listed as variants.
 FETCH_PROTOCOL: dict[str, tuple[str, ...]] = {"s4dm": ("--dropout", "0.1")}
 
