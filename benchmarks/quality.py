@@ -13,7 +13,8 @@ agree episode for episode.
 
 Resumable: one JSON row per finished run in `results/quality/results.jsonl`; a second invocation skips the
 runs that have a row (and the ones another live sweep holds), so a sweep killed at the end of a session
-continues where it stopped. `--jobs 2` runs two trainings at once (1 torch thread each). Runs of a suite go
+continues where it stopped; `touch results/quality/STOP` ends a sweep at its next run boundary instead (delete
+the file to go on). `--jobs 2` runs two trainings at once (1 torch thread each). Runs of a suite go
 in the order that fills the tables soonest: seed 0 of every cell first, then seed 1, then seed 2.
 
 Fairness: every model gets the same data, optimiser steps, batch size, evaluation seeds and targets; each
@@ -338,16 +339,27 @@ def take_next(todo: list[dict], building: set[tuple[str, int]]) -> dict:
     return todo.pop(0)
 
 
+def stop_file(results: Path) -> Path:
+    """`touch` it to end a sweep at its next run boundary: every job finishes the run it has, then takes no other
+    (a session's end, without losing a run that is half done). Delete it to go on."""
+    return results.parent / "STOP"
+
+
 def run_all(todo: list[dict], jobs: int, results: Path, runs_dir: Path) -> None:
     """Train `todo` with `jobs` runs at once, in order, except that a run whose dataset is being built elsewhere
     waits for a later one (`take_next`). A failed run does not stop the others; the first failure is raised at
-    the end."""
+    the end. A `stop_file` ends the sweep at the next run boundary."""
     todo, building, lock, failures = list(todo), set(), threading.Lock(), []
+    stop = stop_file(results)
 
     def worker() -> None:
         while True:
             with lock:
                 if not todo:
+                    return
+                if stop.exists():
+                    print(f"{stop} exists: no new run starts ({len(todo)} left); delete it to go on", flush=True)
+                    todo.clear()
                     return
                 run = take_next(todo, building)
                 item = (run["dataset"], run["size"])

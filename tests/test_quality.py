@@ -28,6 +28,13 @@ def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch, capsys):
         "--eval-episodes", "2", "--size", "3", "--jobs", "2", "--out", str(out),
         "--train-args", "--hidden_size 16 --n_layer 1 --d_state 8 --learning_rate 1e-2 --warmup_steps 0",
     ]  # fmt: skip
+    stop = quality.stop_file(out / "results.jsonl")  # a STOP file: no run starts, and the sweep says so
+    stop.parent.mkdir(parents=True)
+    stop.touch()
+    quality.main(argv)
+    assert "exists: no new run starts (2 left); delete it to go on" in capsys.readouterr().out
+    assert not (out / "results.jsonl").exists() and not (out / "runs").exists()
+    stop.unlink()
     assert quality.main(argv) == 0
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert sorted(r["name"] for r in rows) == sorted(
