@@ -105,7 +105,12 @@ SEED001_SUCCESS = {  # task -> {kind: (50 steps, 100 steps)}; the 90/10 Slide ce
     "pickandplace": {"random": (7, 7), "90-10": (6, 50), "expert": (82, 96)},
     "slide": {"random": (0, 2), "90-10": (None, 3), "expert": (4, 4)},
 }
+# Issue #17's goals: S4DM >= DT >= BC at the last iteration in 5 of the 6 MuJoCo cells; S4DM at least the data's
+# mean return on every medium set; S4DM's success within 50 steps at the last evaluation on Fetch expert data and
+# on random Reach (seed 001's DT: 100 / 55 / 82 / 4 % expert, 9 % random Reach).
+GOAL_MUJOCO_ORDER = 5
 GOALS_FETCH_EXPERT_50 = {"reach": 100, "push": 90, "pickandplace": 95, "slide": 40}
+GOAL_FETCH_RANDOM_REACH_50 = 50
 
 _write_lock = threading.Lock()
 
@@ -629,6 +634,73 @@ def mujoco_section(rows: list[dict], out: Path) -> list[str]:
     return lines + norm + figures + [""]
 
 
+def _last(rows: list[dict], value=None) -> tuple[float, int] | None:
+    """(seed mean at the last iteration every seed evaluated, seeds), high target; None without rows."""
+    points = curve(rows, value=value)
+    return (points[-1][1], points[-1][3]) if points else None
+
+
+def goals_section(rows: list[dict]) -> list[str]:
+    """Issue #17's goals, each cell and its verdict recomputed from the rows (last iteration, high target, mean
+    over seeds): the section a reader looks at first."""
+    mujoco, fetch = _group(rows, "mujoco"), _group(rows, "fetch")
+    if not mujoco and not fetch:
+        return []
+
+    def seeds(n: int) -> str:
+        return f"{n} seed{'s' if n > 1 else ''}"
+
+    lines = [
+        "## Goals (issue #17)",
+        "",
+        "Last iteration, high target, mean over seeds; every cell is recomputed from `results.jsonl` with the "
+        "tables below. A goal whose cells are not all measured yet says so.",
+        "",
+        "| goal | measured | met |",
+        "|---|---|---|",
+    ]
+    # S4DM >= DT >= BC in GOAL_MUJOCO_ORDER of the six MuJoCo cells
+    cells, held, missing = [], 0, 0
+    for dataset in MUJOCO:
+        last = {m: _last(mujoco.get((dataset, m), [])) for m in MODELS}
+        if any(v is None for v in last.values()):
+            missing += 1
+            continue
+        s, d, b = (last[m][0] for m in MODELS)
+        ok = s >= d >= b
+        held += ok
+        why = "" if ok else (" (S4DM < DT)" if s < d else " (DT < BC)")
+        cells.append(f"{dataset} {round(s)} / {round(d)} / {round(b)}{why}")
+    if cells:
+        verdict = ("yes" if held >= GOAL_MUJOCO_ORDER else
+                   "no" if held + missing < GOAL_MUJOCO_ORDER else "not yet measured")  # fmt: skip
+        lines.append(f"| S4DM ≥ DT ≥ BC in ≥ {GOAL_MUJOCO_ORDER} of {len(MUJOCO)} MuJoCo cells (S4DM / DT / BC) | "
+                     f"holds in {held} of {len(cells)}: " + "; ".join(cells) + f" | {verdict} |")  # fmt: skip
+    # S4DM >= the data's mean return on every medium set
+    cells, ok_all, missing = [], True, 0
+    for dataset in (d for d in MUJOCO if d.endswith("-medium")):
+        rs = mujoco.get((dataset, "s4dm"), [])
+        last = _last(rs)
+        if last is None:
+            missing += 1
+            continue
+        mean = rs[0]["data"]["return_mean"]
+        ok_all &= last[0] >= mean
+        cells.append(f"{dataset} {round(last[0])} against {round(mean)}")
+    if cells:
+        verdict = "no" if not ok_all else ("yes" if not missing else "not yet measured")
+        lines.append("| S4DM ≥ the data's mean return on every medium set | " + "; ".join(cells) + f" | {verdict} |")
+    # Fetch: S4DM's success within 50 steps
+    asks = [(f"fetch{t}-expert", g) for t, g in GOALS_FETCH_EXPERT_50.items()]
+    asks.append(("fetchreach-random", GOAL_FETCH_RANDOM_REACH_50))
+    for dataset, goal in asks:
+        last = _last(fetch.get((dataset, "s4dm"), []), value=success_within(50))
+        cell = "—" if last is None else f"{100 * last[0]:.0f} % ({seeds(last[1])})"
+        verdict = "not yet measured" if last is None else ("yes" if 100 * last[0] >= goal else "no")
+        lines.append(f"| {dataset}: S4DM success within 50 steps ≥ {goal} % | {cell} | {verdict} |")
+    return lines + [""]
+
+
 def _rates(rows: list[dict]) -> str:
     fetch, shown = learning_rates(rows, "fetch"), table_rates(rows)
     searched = {r["model"] for r in rows if r["suite"] == "fetch-lr"}
@@ -656,12 +728,15 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
         "",
         "Success within 0.05 of the goal at some step before 50 / 100 steps over 100 trials, at the best "
         "evaluation (by 50-step success) and the last; mean over seeds; high target, and the last evaluation at "
-        "the low target (twice as far from 0) beside it, as seed 000 shows both. Seed 001: its DT, best epoch. "
+        "the low target (twice as far from 0) beside it, as seed 000 shows both. \"At the goal at the end\": within "
+        "0.05 at the trial's last (100th) step, gymnasium-robotics' `is_success` there, the usual HER-style "
+        "measure; a policy that passes through the goal counts for the seed's measure but not for this one. "
+        "Seed 001: its DT, best epoch. "
         f"Learning rates: {_rates(rows)}. Arguments beyond each model's defaults: {_protocols()}.",
         "",
         "| Task | Data | Model | Seeds | 50 steps best | 50 steps last | 50 steps last, low target | 100 steps best | "
-        "100 steps last | Average return last | Data mean return | Seed 001 DT 50 / 100 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "100 steps last | At the goal at the end, last | Average return last | Data mean return | Seed 001 DT 50 / 100 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for dataset in FETCH:
         task, kind = dataset[len("fetch"):].split("-", 1)
@@ -673,13 +748,14 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
             b50, l50 = _cell(s50, digits=0, pct=True)
             low50 = _cell(curve(rs, target_index=1, value=success_within(50)), digits=0, pct=True)[1]
             b100, l100 = _cell(s100, digits=0, pct=True)
+            held = _cell(curve(rs, value=lambda ep, ev: float(bool(ep.get("success")))), digits=0, pct=True)[1]
             seed = SEED001_SUCCESS[task][kind]
             # the seed's DT beside our DT, or beside the first model of the cell while our DT has no row
             shown = "dt" if "dt" in present else present[0]
             seed_cell = f"{'—' if seed[0] is None else seed[0]}% / {seed[1]}%" if m == shown else ""
             lines.append(
                 f"| {task} | {kind} | {m.upper() if m != 's4dm' else 'S4DM'} | {len(rs)} | {b50} | {l50} | {low50} | {b100} | "
-                f"{l100} | {_cell(ret, digits=2)[1]} | {rs[0]['data']['return_mean']:.2f} | {seed_cell} |"
+                f"{l100} | {held} | {_cell(ret, digits=2)[1]} | {rs[0]['data']['return_mean']:.2f} | {seed_cell} |"
             )
         models = {m: groups.get((dataset, m), []) for m in MODELS}
         if any(models.values()):
@@ -840,20 +916,24 @@ def _plot(models: dict[str, list[dict]], png: Path, title: str, ylabel: str, hli
 
 
 def report(out: Path) -> Path:
-    """results/quality/README.md (plan, tables, checks) and the PNGs, from results.jsonl alone."""
+    """results/quality/README.md (goals, plan, tables, checks, session log) and the PNGs, from results.jsonl and
+    the hand-written PLAN.md / HISTORY.md."""
     import matplotlib
 
     matplotlib.use("Agg")
     rows = read_rows(out / "results.jsonl")
-    plan_md = out / "PLAN.md"
+    def text(name: str) -> list[str]:  # the hand-written parts: the plan (top) and the session log (bottom)
+        path = out / name
+        return [path.read_text(encoding="utf-8").strip(), ""] if path.is_file() else []
+
     lines = ["# Decision quality: seed 000 Table 1 and seed 001 Table 2, rebuilt", ""]
-    if plan_md.is_file():
-        lines += [plan_md.read_text(encoding="utf-8").strip(), ""]
     lines += [f"{len(rows)} runs in `results.jsonl`; every cell below is recomputed from it by "
               "`python benchmarks/quality.py --report-only`.", ""]  # fmt: skip
+    lines += goals_section(rows) + text("PLAN.md")
     for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out), start_target_section(out),
                     variants_section(rows), checks_section(rows)):
         lines += section
+    lines += text("HISTORY.md")
     path = out / "README.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path

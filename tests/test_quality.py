@@ -55,6 +55,22 @@ def test_quality_sweep_tables_come_from_its_rows(tmp_path, monkeypatch, capsys):
     assert f"{np.mean(per_seed):.1f} ± {se:.1f}" in table, table
     assert (out / "returns_hopper-medium.png").stat().st_size > 1000
     assert "2 of 2 runs agree" in table
+    # the goals: S4DM's last-iteration mean against its data's mean (the other medium sets are not measured), and
+    # S4DM >= DT >= BC counted over the cells that have all three models
+    data_mean, s4dm = rows[0]["data"]["return_mean"], float(np.mean(per_seed))
+    verdict = "not yet measured" if s4dm >= data_mean else "no"
+    assert f"| hopper-medium {round(s4dm)} against {round(data_mean)} | {verdict} |" in table
+    assert "| fetchreach-expert: S4DM success within 50 steps ≥ 100 % | — | not yet measured |" in table
+
+    def as_model(model: str, shift: float) -> list[dict]:
+        return [{**r, "model": model, "evaluations": [
+            {**e, "episodes": [{**ep, "episode_return": ep["episode_return"] + shift} for ep in e["episodes"]]}
+            for e in r["evaluations"]]} for r in rows]  # fmt: skip
+
+    for dt, bc, held, why in ((-1, -2, 1, ""), (1, -2, 0, " (S4DM < DT)"), (-2, -1, 0, " (DT < BC)")):
+        goals = "\n".join(quality.goals_section(rows + as_model("dt", dt) + as_model("bc", bc)))
+        cell = f"hopper-medium {round(s4dm)} / {round(s4dm + dt)} / {round(s4dm + bc)}{why}"
+        assert f"holds in {held} of 1: {cell} | not yet measured |" in goals, goals
     capsys.readouterr()
     quality.main(argv)
     assert "0 runs to go" in capsys.readouterr().out
