@@ -14,7 +14,11 @@ Printed per run:
   carry), moved but not held and short of the goal (for Reach only success / missed);
 - the mean |action − expert action| over the position part, on steps where the gripper holds the object (the
   expert's own test: object within 2 cm, fingers closed on it) and on the other steps, for successful and failed trials;
-- the ratio of the run's to the expert's position-action size on those holding steps (1 = the expert's speed).
+- the ratio of the run's to the expert's position-action size on those holding steps (1 = the expert's speed);
+- for the object tasks, where the failed trials left the object (medians): the way it went along the line from its
+  start to the goal, as a fraction of that line (1 = at the goal's distance; below 1 short of it, above 1 past
+  it), and its distance off that line, in cm. Push and Slide fail without holding; these say whether the object
+  stopped short, went past, or went the wrong way.
 Writes nothing.
 """
 
@@ -52,7 +56,7 @@ def play(policy, expert, env, seed: int) -> dict:
     policy.reset()
     has_object = expert.spec.env_id != "FetchReach-v4"
     start = split_observation(obs, expert.spec)
-    reward, success, moved, steps = None, False, 0.0, []
+    reward, success, moved, steps, o = None, False, 0.0, [], start
     for _ in range(HORIZON):
         o = split_observation(obs, expert.spec)
         action = policy.act(obs, reward)
@@ -70,11 +74,17 @@ def play(policy, expert, env, seed: int) -> dict:
         )
         obs, reward, _, _, info = env.step(action)
         success = success or bool(info.get("is_success"))
+        o = split_observation(obs, expert.spec)
         if has_object:
-            moved = max(
-                moved,
-                float(np.linalg.norm(split_observation(obs, expert.spec).object_pos - start.object_pos)),
-            )
+            moved = max(moved, float(np.linalg.norm(o.object_pos - start.object_pos)))
+    way = off = float("nan")
+    if has_object:  # where the object ended, in the frame of its start -> goal line
+        line = start.desired_goal - start.object_pos
+        length = float(np.linalg.norm(line))
+        went = o.object_pos - start.object_pos
+        if length > 1e-6:
+            way = float(went @ line) / length**2
+            off = float(np.linalg.norm(went - way * line))
     if success:
         outcome = "success"
     elif not has_object:
@@ -83,7 +93,7 @@ def play(policy, expert, env, seed: int) -> dict:
         outcome = "never moved the object"
     else:
         outcome = "held, short of the goal" if steps[-1][3] else "moved, not held, short"
-    return {"outcome": outcome, "steps": np.array(steps, dtype=np.float64)}
+    return {"outcome": outcome, "steps": np.array(steps, dtype=np.float64), "way": way, "off": off}
 
 
 def _mean(trials: list[dict], holding: bool, column: int) -> float:
@@ -117,6 +127,8 @@ def probe(run: Path, env_id: str, target: float | None, episodes: int, seed: int
         "error_holding": (_mean(won, True, 0), _mean(lost, True, 0)),
         "error_other": (_mean(won, False, 0), _mean(lost, False, 0)),
         "speed_holding": _mean(trials, True, 1) / _mean(trials, True, 2),
+        "failed_way": float(np.median([t["way"] for t in lost])) if lost else float("nan"),
+        "failed_off_cm": 100 * float(np.median([t["off"] for t in lost])) if lost else float("nan"),
     }
 
 
@@ -147,16 +159,17 @@ def main(argv: list[str] | None = None) -> int:
         "| run | target | "
         + " | ".join(OUTCOMES)
         + " | error holding (success / failed) | error other (success / failed)"
-        " | speed holding, run / expert |"
+        " | speed holding, run / expert | failed: way to the goal | failed: off the line, cm |"
     )
-    print("|---|---:|" + "---:|" * (len(OUTCOMES) + 3))
+    print("|---|---:|" + "---:|" * (len(OUTCOMES) + 5))
     for name in args.runs:
         r = probe(args.out / "runs" / name, configs[name]["env_id"], args.target, args.episodes, args.seed)
         print(
             f"| {name} | {r['target']:g} | "
             + " | ".join(str(r["counts"][k]) for k in OUTCOMES)
             + f" | {r['error_holding'][0]:.3f} / {r['error_holding'][1]:.3f}"
-            f" | {r['error_other'][0]:.3f} / {r['error_other'][1]:.3f} | {r['speed_holding']:.2f} |",
+            f" | {r['error_other'][0]:.3f} / {r['error_other'][1]:.3f} | {r['speed_holding']:.2f}"
+            f" | {r['failed_way']:.2f} | {r['failed_off_cm']:.1f} |",
             flush=True,
         )
     return 0

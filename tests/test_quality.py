@@ -327,3 +327,38 @@ def test_the_failure_probe_replays_the_sweeps_fetch_trials(tmp_path, monkeypatch
     assert 0 < result["counts"]["success"] < 6, result  # some won and some lost: the count can tell them apart
     with pytest.raises(SystemExit):
         fetch_failure_probe.main(["no-such-run", "--out", str(out)])
+
+
+def test_the_failure_probe_says_where_a_pushed_object_ended():
+    """On the real FetchPush, the probe's geometry of a trial: the scripted expert pushes the block to the goal
+    (about the whole way along its start -> goal line, little off it), and a gripper that does nothing leaves it
+    where it was (no way along the line at all)."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.fetch_failure_probe import play
+    from hf_s4dm.envs.experts import get_expert
+    from hf_s4dm.envs.make import make_env
+
+    class Still:
+        target_return = None
+
+        def reset(self):
+            pass
+
+        def act(self, obs, reward):
+            return np.zeros(4)
+
+    class Scripted(Still):
+        def __init__(self, expert):
+            self.expert = expert
+
+        def act(self, obs, reward):
+            return self.expert(obs)
+
+    expert, env = get_expert("FetchPush-v4"), make_env("FetchPush-v4", flatten=False)
+    try:
+        done = play(Scripted(expert), expert, env, seed=10000)
+        still = play(Still(), expert, env, seed=10000)
+    finally:
+        env.close()
+    assert done["outcome"] == "success" and 0.6 < done["way"] < 1.4 and done["off"] < 0.05, done
+    assert still["outcome"] == "never moved the object" and abs(still["way"]) < 0.05 and still["off"] < 0.01, still
