@@ -900,7 +900,7 @@ def _plot(models: dict[str, list[dict]], png: Path, title: str, ylabel: str, hli
         steps = [p[0] for p in points]
         mean = np.array([p[1] for p in points])
         se = np.nan_to_num(np.array([p[2] for p in points]))
-        (line,) = ax.plot(steps, mean, marker="o", label=f"{m.upper() if m != 's4dm' else 'S4DM'} ({len(rs)} seeds)")
+        (line,) = ax.plot(steps, mean, marker="o", label=f"{m.upper() if m != 's4dm' else 'S4DM'} ({len(rs)} seed{'s' if len(rs) != 1 else ''})")
         ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.2)
     if hline is not None:
         ax.axhline(hline, color="grey", linestyle=":", label="data mean")
