@@ -18,7 +18,10 @@ Printed per run:
 - for the object tasks, where the failed trials left the object (medians): the way it went along the line from its
   start to the goal, as a fraction of that line (1 = at the goal's distance; below 1 short of it, above 1 past
   it), and its distance off that line, in cm. Push and Slide fail without holding; these say whether the object
-  stopped short, went past, or went the wrong way.
+  stopped short, went past, or went the wrong way;
+- for Slide, the launch: the puck's fastest speed in the trial over the speed a free slide from its start needs to
+  end at the goal (`launch_velocity`, the scripted expert's own model of the table), medians for successful and
+  failed trials (1 = the speed the goal needs; the expert's own trials are near 1).
 Writes nothing.
 """
 
@@ -50,13 +53,22 @@ HORIZON = 50  # the Fetch tasks' own episode length: the sweep's "success within
 def play(policy, expert, env, seed: int) -> dict:
     """One trial: its outcome and, per step, the position-action error against the expert, the two action sizes
     and whether the gripper held the object."""
-    from hf_s4dm.envs.experts import split_observation
+    from hf_s4dm.envs.experts import SlideExpert, launch_velocity, split_observation
 
     obs, _ = env.reset(seed=seed)
     policy.reset()
     has_object = expert.spec.env_id != "FetchReach-v4"
     start = split_observation(obs, expert.spec)
     reward, success, moved, steps, o = None, False, 0.0, [], start
+    slide = expert.spec.env_id == "FetchSlide-v4"
+    needed = (
+        float(
+            np.linalg.norm(launch_velocity(start.desired_goal[:2] - start.object_pos[:2], SlideExpert.decel))
+        )
+        if slide
+        else float("nan")
+    )
+    fastest = 0.0
     for _ in range(HORIZON):
         o = split_observation(obs, expert.spec)
         action = policy.act(obs, reward)
@@ -77,6 +89,7 @@ def play(policy, expert, env, seed: int) -> dict:
         o = split_observation(obs, expert.spec)
         if has_object:
             moved = max(moved, float(np.linalg.norm(o.object_pos - start.object_pos)))
+            fastest = max(fastest, float(np.linalg.norm(o.object_velp[:2])))
     way = off = float("nan")
     if has_object:  # where the object ended, in the frame of its start -> goal line
         line = start.desired_goal - start.object_pos
@@ -93,7 +106,10 @@ def play(policy, expert, env, seed: int) -> dict:
         outcome = "never moved the object"
     else:
         outcome = "held, short of the goal" if steps[-1][3] else "moved, not held, short"
-    return {"outcome": outcome, "steps": np.array(steps, dtype=np.float64), "way": way, "off": off}
+    launch = fastest / needed if slide and needed > 1e-9 else float("nan")
+    return {
+        "outcome": outcome, "steps": np.array(steps, dtype=np.float64), "way": way, "off": off, "launch": launch,
+    }  # fmt: skip
 
 
 def _mean(trials: list[dict], holding: bool, column: int) -> float:
@@ -129,7 +145,12 @@ def probe(run: Path, env_id: str, target: float | None, episodes: int, seed: int
         "speed_holding": _mean(trials, True, 1) / _mean(trials, True, 2),
         "failed_way": float(np.median([t["way"] for t in lost])) if lost else float("nan"),
         "failed_off_cm": 100 * float(np.median([t["off"] for t in lost])) if lost else float("nan"),
+        "launch": (_median(won, "launch"), _median(lost, "launch")),
     }
+
+
+def _median(trials: list[dict], key: str) -> float:
+    return float(np.median([t[key] for t in trials])) if trials else float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -159,9 +180,10 @@ def main(argv: list[str] | None = None) -> int:
         "| run | target | "
         + " | ".join(OUTCOMES)
         + " | error holding (success / failed) | error other (success / failed)"
-        " | speed holding, run / expert | failed: way to the goal | failed: off the line, cm |"
+        " | speed holding, run / expert | failed: way to the goal | failed: off the line, cm"
+        " | Slide launch / needed (success / failed) |"
     )
-    print("|---|---:|" + "---:|" * (len(OUTCOMES) + 5))
+    print("|---|---:|" + "---:|" * (len(OUTCOMES) + 6))
     for name in args.runs:
         r = probe(args.out / "runs" / name, configs[name]["env_id"], args.target, args.episodes, args.seed)
         print(
@@ -169,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
             + " | ".join(str(r["counts"][k]) for k in OUTCOMES)
             + f" | {r['error_holding'][0]:.3f} / {r['error_holding'][1]:.3f}"
             f" | {r['error_other'][0]:.3f} / {r['error_other'][1]:.3f} | {r['speed_holding']:.2f}"
-            f" | {r['failed_way']:.2f} | {r['failed_off_cm']:.1f} |",
+            f" | {r['failed_way']:.2f} | {r['failed_off_cm']:.1f}"
+            f" | {r['launch'][0]:.2f} / {r['launch'][1]:.2f} |",
             flush=True,
         )
     return 0

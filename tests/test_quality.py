@@ -362,3 +362,39 @@ def test_the_failure_probe_says_where_a_pushed_object_ended():
         env.close()
     assert done["outcome"] == "success" and 0.6 < done["way"] < 1.4 and done["off"] < 0.05, done
     assert still["outcome"] == "never moved the object" and abs(still["way"]) < 0.05 and still["off"] < 0.01, still
+    assert np.isnan(done["launch"]), "the launch speed is a Slide measure: a pushed block does not slide freely"
+
+
+def test_the_failure_probe_measures_a_slide_launch_against_what_the_goal_needs():
+    """On the real FetchSlide, the probe's launch ratio: the scripted expert, whose own table model defines the
+    speed the goal needs, launches the puck at about that speed and wins; a gripper that does nothing launches it at
+    none, and a half-strength expert (its position actions halved) launches it short."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.fetch_failure_probe import play
+    from hf_s4dm.envs.experts import get_expert
+    from hf_s4dm.envs.make import make_env
+
+    class Scripted:
+        target_return = None
+
+        def __init__(self, expert, gain=1.0):
+            self.expert, self.gain = expert, gain
+
+        def reset(self):
+            pass
+
+        def act(self, obs, reward):
+            action = self.expert(obs).copy()
+            action[:3] *= self.gain
+            return action
+
+    expert, env = get_expert("FetchSlide-v4"), make_env("FetchSlide-v4", flatten=False)
+    try:
+        done = play(Scripted(expert), expert, env, seed=10001)
+        still = play(Scripted(expert, 0.0), expert, env, seed=10001)
+        weak = play(Scripted(expert, 0.5), expert, env, seed=10001)
+    finally:
+        env.close()
+    assert done["outcome"] == "success" and 0.85 < done["launch"] < 1.2, done
+    assert still["outcome"] == "never moved the object" and still["launch"] < 0.01, still
+    assert weak["launch"] < 0.85 * done["launch"], (weak, done)
