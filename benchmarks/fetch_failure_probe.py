@@ -21,7 +21,11 @@ Printed per run:
   stopped short, went past, or went the wrong way;
 - for Slide, the launch: the puck's fastest speed in the trial over the speed a free slide from its start needs to
   end at the goal (`launch_velocity`, the scripted expert's own model of the table), medians for successful and
-  failed trials (1 = the speed the goal needs; the expert's own trials are near 1).
+  failed trials (1 = the speed the goal needs; the expert's own trials are near 1);
+- with `--teacher-forced`, the same model on the data's own windows (the run's dataset, every 5th start of its last
+  100 episodes, the expert's actions as the action history): its mean action, sign-aligned, where the expert's
+  position action is saturated (at ±1), and its size over the expert's where that is between 0.3 and 1. Near 1
+  there and short in the trials, the shortfall builds up in closed loop, not in what the model fits.
 Writes nothing.
 """
 
@@ -149,6 +153,50 @@ def probe(run: Path, env_id: str, target: float | None, episodes: int, seed: int
     }
 
 
+def teacher_forced(run: Path, episodes: int = 100, every: int = 5) -> dict:
+    """The run's model on its dataset's own windows (its last `episodes` episodes, a window starting at every
+    `every`-th step, the data's actions as history): the sign-aligned mean of its position action where the
+    expert's is saturated, and |model| / |expert| where 0.3 < |expert| < 1 (see the module docstring)."""
+    import torch
+
+    from hf_s4dm.data import DecisionTrajectoryCollator, load_episodes
+    from hf_s4dm.evaluation import load_checkpoint
+    from hf_s4dm.models.normalization import Normalization
+
+    torch.set_num_threads(1)
+    identity = json.loads((run / "run.json").read_text())["dataset"]
+    model = load_checkpoint(str(run)).eval()
+    cfg = model.config
+    norm = Normalization.from_config(cfg)
+    data = load_episodes(identity["id"], identity.get("config"), progress=False)
+    data = data.select(range(max(len(data) - episodes, 0), len(data)))
+    collator = DecisionTrajectoryCollator(
+        data, context_length=getattr(cfg, "context_length", None) or 20, return_scale=norm.return_scale,
+        state_mean=norm.state_mean, state_std=norm.state_std, max_ep_len=cfg.max_ep_len, env_id=cfg.env_id,
+    )  # fmt: skip
+    rows = [
+        {"episode": e, "start": t} for e, n in enumerate(collator.lengths) for t in range(0, int(n), every)
+    ]
+    predicted, wanted = [], []
+    with torch.inference_mode():
+        for i in range(0, len(rows), 64):
+            batch = collator(rows[i : i + 64])
+            out = model(**{k: batch[k] for k in ("states", "actions", "rewards", "returns_to_go", "timesteps",
+                                                 "attention_mask")})  # fmt: skip
+            mask = batch["attention_mask"].bool()
+            predicted.append(out.action_preds[mask][:, :3].float().numpy())
+            wanted.append(batch["actions"][mask][:, :3].float().numpy())
+    a, want = np.concatenate(predicted), np.concatenate(wanted)
+    saturated = np.abs(want) >= 0.999
+    middle = (np.abs(want) > 0.3) & ~saturated
+    return {
+        "saturated": float(np.mean((a * np.sign(want))[saturated])) if saturated.any() else float("nan"),
+        "middle": float(np.abs(a)[middle].sum() / np.abs(want)[middle].sum())
+        if middle.any()
+        else float("nan"),
+    }
+
+
 def _median(trials: list[dict], key: str) -> float:
     return float(np.median([t[key] for t in trials])) if trials else float("nan")
 
@@ -162,6 +210,9 @@ def main(argv: list[str] | None = None) -> int:
         "--seed", type=int, default=10000, help="first trial seed (10000: the sweep's evaluations)"
     )
     p.add_argument("--out", type=Path, default=OUT)
+    p.add_argument(
+        "--teacher-forced", action="store_true", help="also the model's actions on the data's own windows"
+    )
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error(f"--episodes must be at least 1, got {args.episodes}")
@@ -182,8 +233,9 @@ def main(argv: list[str] | None = None) -> int:
         + " | error holding (success / failed) | error other (success / failed)"
         " | speed holding, run / expert | failed: way to the goal | failed: off the line, cm"
         " | Slide launch / needed (success / failed) |"
+        + (" on the data: saturated action | on the data: size / expert's |" if args.teacher_forced else "")
     )
-    print("|---|---:|" + "---:|" * (len(OUTCOMES) + 6))
+    print("|---|---:|" + "---:|" * (len(OUTCOMES) + 6 + 2 * args.teacher_forced))
     for name in args.runs:
         r = probe(args.out / "runs" / name, configs[name]["env_id"], args.target, args.episodes, args.seed)
         print(
@@ -192,7 +244,12 @@ def main(argv: list[str] | None = None) -> int:
             + f" | {r['error_holding'][0]:.3f} / {r['error_holding'][1]:.3f}"
             f" | {r['error_other'][0]:.3f} / {r['error_other'][1]:.3f} | {r['speed_holding']:.2f}"
             f" | {r['failed_way']:.2f} | {r['failed_off_cm']:.1f}"
-            f" | {r['launch'][0]:.2f} / {r['launch'][1]:.2f} |",
+            f" | {r['launch'][0]:.2f} / {r['launch'][1]:.2f} |"
+            + (
+                " {saturated:.2f} | {middle:.2f} |".format(**teacher_forced(args.out / "runs" / name))
+                if args.teacher_forced
+                else ""
+            ),
             flush=True,
         )
     return 0

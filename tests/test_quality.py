@@ -325,6 +325,8 @@ def test_the_failure_probe_replays_the_sweeps_fetch_trials(tmp_path, monkeypatch
     assert result["counts"]["success"] == round(6 * last_success(row)[0])
     assert result["target"] == pytest.approx(row["targets"][0])
     assert 0 < result["counts"]["success"] < 6, result  # some won and some lost: the count can tell them apart
+    fitted = fetch_failure_probe.teacher_forced(out / "runs" / row["name"], episodes=5)
+    assert 0 < fitted["middle"] < 2 and -1 <= fitted["saturated"] <= 1, fitted  # measured on real windows
     with pytest.raises(SystemExit):
         fetch_failure_probe.main(["no-such-run", "--out", str(out)])
 
