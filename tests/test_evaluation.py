@@ -8,6 +8,7 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from transformers import AutoModel, DecisionTransformerConfig, DecisionTransformerModel
 
 import hf_s4dm  # noqa: F401  (registers the Auto classes)
@@ -472,3 +473,33 @@ def test_each_fetch_copy_is_asked_for_its_own_start_target(tmp_path, monkeypatch
     )
     with pytest.raises(ValueError, match="must return 3 finite targets"):
         DecisionPolicy(model, target_return=lambda obs: np.zeros(2)).act(firsts)
+
+
+@pytest.mark.parametrize("kind", ["s4dm", "dt", "bc"])
+def test_a_linear_action_head_acts_inside_the_action_box(kind):
+    """`--action_tanh false` builds each model with a linear action head; the policy clips its output to
+    [-1, 1] before playing it and before feeding it back as the next step's action token."""
+    from hf_s4dm.training.arguments import build_model, parse_args
+
+    model_args = parse_args(["--model_type", kind, "--action_tanh", "false", "--hidden_size", "32", "--n_layer", "1"])[0]
+    model = build_model(model_args, state_dim=11, act_dim=3, max_ep_len=1000, max_length=20)
+    assert model.config.action_tanh is False
+    assert not any(isinstance(m, torch.nn.Tanh) for m in model.predict_action.modules())
+    with torch.no_grad():  # the head asks for +4 on the first joint, far outside the box
+        model.predict_action[0].bias.copy_(torch.tensor([4.0, 0.0, 0.0]))
+    model.config.env_id = "Hopper-v5"
+    unit_statistics(model.config)
+    model.eval()
+    env = make_env("Hopper-v5")
+    obs, _ = env.reset(seed=0)
+    policy = DecisionPolicy(model, target_return=3600.0, context="recurrent" if kind != "dt" else 20)
+    policy.reset()
+    raw = model.predict_action[0](torch.zeros(1, 32))[0]
+    assert raw[0] > 1.0  # so the clip below is what keeps the action inside
+    for _ in range(3):
+        action = policy.act(obs)
+        assert np.all(np.abs(action) <= 1.0) and action[0] == 1.0
+        fed = policy._actor.prev if kind != "dt" else policy._actor.actions[-1]
+        assert float(fed.abs().max()) <= 1.0
+        obs, reward, *_ = env.step(action)
+    env.close()

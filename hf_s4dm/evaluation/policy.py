@@ -71,6 +71,13 @@ def check_context(context: str | int, kind: str, where: str = "DecisionPolicy") 
         raise ValueError(f"{where}: context must be 'auto', 'recurrent' or a positive int K, got {context!r}")
 
 
+def bounded(action: torch.Tensor, model: torch.nn.Module) -> torch.Tensor:
+    """A linear action head's output (`config.action_tanh=False`) clipped to [-1, 1], every supported
+    environment's action box, before it is played and fed back as the next step's action token; a tanh head's
+    output is already inside."""
+    return action if getattr(model.config, "action_tanh", True) else action.clamp(-1.0, 1.0)
+
+
 class _Recurrent:
     """S4DM / BC through `model.step`: constant work per environment step."""
 
@@ -79,7 +86,7 @@ class _Recurrent:
 
     def act(self, states: torch.Tensor, rtg: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
         action, self.cache = self.model.step(states, rtg, timesteps, prev_actions=self.prev, cache=self.cache)
-        self.prev = action
+        self.prev = action = bounded(action, self.model)
         return action
 
 
@@ -108,7 +115,7 @@ class _Window:
             timesteps=torch.stack(self.timesteps[-self.K :], dim=1),  # (B, k)
             attention_mask=torch.ones(s.shape[0], s.shape[1], dtype=torch.long, device=s.device),
         )
-        action = out.action_preds[:, -1]  # (B, act_dim)
+        action = bounded(out.action_preds[:, -1], self.model)  # (B, act_dim)
         self.actions[-1] = action
         return action
 

@@ -20,6 +20,6 @@ def n_positions(max_length: int) -> int:
 def dt_config(*, max_length: int, dropout: float, **sizes: int) -> DecisionTransformerConfig:
     """The stock config for contexts of up to `max_length` steps (at least GPT-2's 1024 positions, as the DT
     reference), `dropout` on residuals, embeddings and attention; `sizes`: state_dim, act_dim, max_ep_len,
-    hidden_size, n_layer, n_head."""
+    hidden_size, n_layer, n_head, action_tanh."""
     positions = max(1024, n_positions(max_length))
     return DecisionTransformerConfig(**sizes, n_positions=positions, **dict.fromkeys(DROPOUT_FIELDS, dropout))

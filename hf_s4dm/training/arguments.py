@@ -56,6 +56,13 @@ class ModelArguments:
     dropout: float | None = field(
         default=None, metadata={"help": "default: 0.2 for S4DM (seed 000), 0.1 else"}
     )
+    action_tanh: bool = field(
+        default=True,
+        metadata={
+            "help": "tanh on the action head (DT reference); false: a linear head, its actions clipped to "
+            "[-1, 1] when acting (no vanishing gradient at saturated ±1 targets)"
+        },
+    )
     seed_preset: bool = field(
         default=False, metadata={"help": "S4DM: seed 000's best grid point (N=256, 16 layers)"}
     )
@@ -86,7 +93,7 @@ DEFAULT_S4DM_MODE = "dplr"
 # --dt_min) do not count: the checkpoint's weights replace what they would initialise.
 ARCHITECTURE_FIELDS = (
     "hidden_size", "n_layer", "d_state", "mode", "token_layout", "prenorm", "embed_layer_norm", "n_head",
-    "context_steps",
+    "context_steps", "action_tanh",
 )  # fmt: skip
 
 
@@ -372,6 +379,7 @@ def s4dm_config(model_args: ModelArguments, **sizes) -> S4DecisionConfig:
         token_layout=model_args.token_layout,
         prenorm=model_args.prenorm,
         embed_layer_norm=model_args.embed_layer_norm,
+        action_tanh=model_args.action_tanh,
     )
     for name in ("hidden_size", "n_layer", "d_state", "mode", "init", "dropout", "dt_min"):
         if getattr(model_args, name) is not None:  # else the config's (or the preset's) default
@@ -392,7 +400,7 @@ def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep
         dropout = 0.1 if model_args.dropout is None else model_args.dropout
         config = dt_config(
             **common, max_length=max_length, hidden_size=hidden_size, n_layer=n_layer, n_head=model_args.n_head,
-            dropout=dropout,
+            dropout=dropout, action_tanh=model_args.action_tanh,
         )  # fmt: skip
         return DecisionTransformerModel(config)
     config = BehaviorCloningConfig(
@@ -401,6 +409,7 @@ def build_model(model_args: ModelArguments, state_dim: int, act_dim: int, max_ep
         n_layer=n_layer,
         context_steps=model_args.context_steps,
         dropout=0.1 if model_args.dropout is None else model_args.dropout,
+        action_tanh=model_args.action_tanh,
     )
     return BehaviorCloningModel(config)
 
