@@ -161,6 +161,7 @@ def teacher_forced(run: Path, episodes: int = 100, every: int = 5) -> dict:
 
     from hf_s4dm.data import DecisionTrajectoryCollator, load_episodes
     from hf_s4dm.evaluation import load_checkpoint
+    from hf_s4dm.evaluation.policy import bounded
     from hf_s4dm.models.normalization import Normalization
 
     torch.set_num_threads(1)
@@ -184,7 +185,7 @@ def teacher_forced(run: Path, episodes: int = 100, every: int = 5) -> dict:
             out = model(**{k: batch[k] for k in ("states", "actions", "rewards", "returns_to_go", "timesteps",
                                                  "attention_mask")})  # fmt: skip
             mask = batch["attention_mask"].bool()
-            predicted.append(out.action_preds[mask][:, :3].float().numpy())
+            predicted.append(bounded(out.action_preds, model)[mask][:, :3].float().numpy())  # as it would act
             wanted.append(batch["actions"][mask][:, :3].float().numpy())
     a, want = np.concatenate(predicted), np.concatenate(wanted)
     saturated = np.abs(want) >= 0.999
