@@ -24,8 +24,10 @@ Printed per run:
   failed trials (1 = the speed the goal needs; the expert's own trials are near 1);
 - with `--teacher-forced`, the same model on the data's own windows (the run's dataset, every 5th start of its last
   100 episodes, the expert's actions as the action history): its mean action, sign-aligned, where the expert's
-  position action is saturated (at ±1), and its size over the expert's where that is between 0.3 and 1. Near 1
-  there and short in the trials, the shortfall builds up in closed loop, not in what the model fits.
+  position action is saturated (at ±1), also split into steady steps (the expert's previous action was the same
+  ±1) and switches (it was not: a phase change, e.g. the start of an approach), and its size over the expert's
+  where that is between 0.3 and 1. Near 1 there and short in the trials, the shortfall builds up in closed loop,
+  not in what the model fits.
 Writes nothing.
 """
 
@@ -178,7 +180,7 @@ def teacher_forced(run: Path, episodes: int = 100, every: int = 5) -> dict:
     rows = [
         {"episode": e, "start": t} for e, n in enumerate(collator.lengths) for t in range(0, int(n), every)
     ]
-    predicted, wanted = [], []
+    predicted, wanted, before = [], [], []
     with torch.inference_mode():
         for i in range(0, len(rows), 64):
             batch = collator(rows[i : i + 64])
@@ -187,11 +189,24 @@ def teacher_forced(run: Path, episodes: int = 100, every: int = 5) -> dict:
             mask = batch["attention_mask"].bool()
             predicted.append(bounded(out.action_preds, model)[mask][:, :3].float().numpy())  # as it would act
             wanted.append(batch["actions"][mask][:, :3].float().numpy())
-    a, want = np.concatenate(predicted), np.concatenate(wanted)
+            # the expert's previous action, NaN at a window's first real step (its previous step is not shown)
+            prev = torch.full_like(batch["actions"][..., :3], float("nan"))
+            prev[:, 1:] = torch.where(mask[:, :-1, None], batch["actions"][:, :-1, :3], prev[:, 1:])
+            before.append(prev[mask].float().numpy())
+    a, want, prev = np.concatenate(predicted), np.concatenate(wanted), np.concatenate(before)
     saturated = np.abs(want) >= 0.999
     middle = (np.abs(want) > 0.3) & ~saturated
+    known = ~np.isnan(prev)
+    steady = saturated & known & (np.abs(prev - want) < 1e-3)
+    switch = saturated & known & ~(np.abs(prev - want) < 1e-3)
+
+    def aligned(where: np.ndarray) -> float:
+        return float(np.mean((a * np.sign(want))[where])) if where.any() else float("nan")
+
     return {
-        "saturated": float(np.mean((a * np.sign(want))[saturated])) if saturated.any() else float("nan"),
+        "saturated": aligned(saturated),
+        "steady": aligned(steady),
+        "switch": aligned(switch),
         "middle": float(np.abs(a)[middle].sum() / np.abs(want)[middle].sum())
         if middle.any()
         else float("nan"),
@@ -234,7 +249,11 @@ def main(argv: list[str] | None = None) -> int:
         + " | error holding (success / failed) | error other (success / failed)"
         " | speed holding, run / expert | failed: way to the goal | failed: off the line, cm"
         " | Slide launch / needed (success / failed) |"
-        + (" on the data: saturated action | on the data: size / expert's |" if args.teacher_forced else "")
+        + (
+            " on the data: saturated action (steady / switch) | on the data: size / expert's |"
+            if args.teacher_forced
+            else ""
+        )
     )
     print("|---|---:|" + "---:|" * (len(OUTCOMES) + 6 + 2 * args.teacher_forced))
     for name in args.runs:
@@ -247,7 +266,9 @@ def main(argv: list[str] | None = None) -> int:
             f" | {r['failed_way']:.2f} | {r['failed_off_cm']:.1f}"
             f" | {r['launch'][0]:.2f} / {r['launch'][1]:.2f} |"
             + (
-                " {saturated:.2f} | {middle:.2f} |".format(**teacher_forced(args.out / "runs" / name))
+                " {saturated:.2f} ({steady:.2f} / {switch:.2f}) | {middle:.2f} |".format(
+                    **teacher_forced(args.out / "runs" / name)
+                )
                 if args.teacher_forced
                 else ""
             ),

@@ -327,6 +327,8 @@ def test_the_failure_probe_replays_the_sweeps_fetch_trials(tmp_path, monkeypatch
     assert 0 < result["counts"]["success"] < 6, result  # some won and some lost: the count can tell them apart
     fitted = fetch_failure_probe.teacher_forced(out / "runs" / row["name"], episodes=5)
     assert 0 < fitted["middle"] < 2 and -1 <= fitted["saturated"] <= 1, fitted  # measured on real windows
+    # the Reach expert holds a saturated move for its first steps, so steady steps exist; a NaN fails here
+    assert -1 <= fitted["steady"] <= 1 and (np.isnan(fitted["switch"]) or -1 <= fitted["switch"] <= 1), fitted
     with pytest.raises(SystemExit):
         fetch_failure_probe.main(["no-such-run", "--out", str(out)])
 
