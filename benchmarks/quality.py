@@ -875,6 +875,76 @@ def variants_section(rows: list[dict]) -> list[str]:
     return lines + [""]
 
 
+def budget_section(rows: list[dict], out: Path) -> list[str]:
+    """Variant runs with more optimiser steps than their suite's runs of the same dataset and model (e.g. `--variant
+    steps6000 --max-steps 6000`) beside those runs: each model's curve at the suite's budget and at the longer one,
+    one table and one PNG (`budget_DATASET.png`) per dataset. Fetch: success within 50 steps; MuJoCo: return."""
+    longer: dict[str, dict[str, tuple[list[dict], list[dict]]]] = defaultdict(dict)  # dataset -> model -> (suite, longer)
+    for r in rows:
+        bases = [b for b in SUITES if r["suite"] != b and r["suite"].startswith(b + "-")]
+        if not bases:
+            continue
+        base = max(bases, key=len)  # fetch-lr-TAG is a fetch-lr variant, not a fetch one
+        suite = [s for s in suite_rows(rows, base) if s["dataset"] == r["dataset"] and s["model"] == r["model"]]
+        if suite and r["max_steps"] > max(s["max_steps"] for s in suite):
+            longer[r["dataset"]].setdefault(r["model"], (suite, []))[1].append(r)
+    if not longer:
+        return []
+    lines = ["## Budget", "",
+             "Variant runs with more optimiser steps, beside the suite's runs of the same dataset and model (its own "
+             "budget, every seed it has); each evaluation's mean over seeds, high target. The learning-rate schedule "
+             "(warm-up over 10 %, then linear decay) stretches with the budget, so the two curves part before the "
+             "shorter one ends.", "",
+             "| data | model | budget (steps, seeds) | each evaluation: step value | last |", "|---|---|---|---|---:|"]  # fmt: skip
+    for dataset, by_model in sorted(longer.items()):
+        fetch = dataset.startswith("fetch")
+        value = success_within(50) if fetch else None
+        fmt = (lambda v: f"{100 * v:.0f} %") if fetch else (lambda v: f"{v:.0f}")
+        curves = {}
+        for m in MODELS:
+            if m not in by_model:
+                continue
+            suite, runs = by_model[m]
+            for tag, rs in (("suite", suite), ("longer", runs)):
+                points = curve(rs, value=value)
+                if not points:
+                    continue
+                steps = max(r["max_steps"] for r in rs)
+                curves[(m, steps)] = points
+                each = ", ".join(f"{s}: {fmt(v)}" for s, v, _, _ in points)
+                name = m.upper() if m != "s4dm" else "S4DM"
+                lines.append(f"| {dataset} | {name} | {steps}, {len(rs)} | {each} | {fmt(points[-1][1])} |")
+        _plot_budget(curves, out / f"budget_{dataset}.png", dataset, "success within 50 steps" if fetch else "return")
+    lines += ["", *(f"![{d}](budget_{d}.png)" for d in sorted(longer) if (out / f"budget_{d}.png").is_file()), ""]
+    return lines
+
+
+def _plot_budget(curves: dict[tuple[str, int], list], png: Path, dataset: str, ylabel: str) -> None:
+    """One line per (model, budget): a model keeps its colour, its suite's (shortest) budget is solid."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    colors, shortest = {}, {}
+    for (m, steps), _ in sorted(curves.items(), key=lambda kv: kv[0][1]):
+        shortest.setdefault(m, steps)
+    for (m, steps), points in curves.items():
+        name = m.upper() if m != "s4dm" else "S4DM"
+        suite = steps == shortest[m]
+        kwargs = {"color": colors[m]} if m in colors else {}
+        (line,) = ax.plot([p[0] for p in points], [p[1] for p in points], marker="o" if suite else "s",
+                          linestyle="-" if suite else "--", label=f"{name}, {steps} steps", **kwargs)  # fmt: skip
+        colors.setdefault(m, line.get_color())
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel(ylabel + " (mean over seeds)")
+    ax.set_title(f"{dataset}: the suite's budget and a longer one", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
 def checks_section(rows: list[dict]) -> list[str]:
     if not rows:
         return []
@@ -931,7 +1001,7 @@ def report(out: Path) -> Path:
               "`python benchmarks/quality.py --report-only`.", ""]  # fmt: skip
     lines += goals_section(rows) + text("PLAN.md")
     for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out), start_target_section(out),
-                    variants_section(rows), checks_section(rows)):
+                    budget_section(rows, out), variants_section(rows), checks_section(rows)):
         lines += section
     lines += text("HISTORY.md")
     path = out / "README.md"

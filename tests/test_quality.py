@@ -402,3 +402,25 @@ def test_the_failure_probe_measures_a_slide_launch_against_what_the_goal_needs()
     assert done["outcome"] == "success" and 0.85 < done["launch"] < 1.2, done
     assert still["outcome"] == "never moved the object" and still["launch"] < 0.01, still
     assert weak["launch"] < 0.85 * done["launch"], (weak, done)
+
+
+def test_a_longer_budget_is_shown_beside_the_suites_runs(tmp_path):
+    """A variant run with more optimiser steps than its suite's runs of the same dataset and model gets a table row
+    and a PNG beside them; a variant at the suite's own budget (another argument) and other datasets do not."""
+    from benchmarks import quality as q
+
+    rows = [_fetch_row("fetch", "s4dm", 1e-3, s, "fetchpush-expert", seed=seed, protocol=q.protocol_of("fetch", "s4dm"))
+            for seed, s in ((0, 6), (1, 8))]  # fmt: skip
+    longer = _fetch_row("fetch", "s4dm", 1e-3, 9, "fetchpush-expert", protocol=q.protocol_of("fetch", "s4dm"))
+    longer["evaluations"] = [{**e, "step": 3 * e["step"]} for e in longer["evaluations"]]
+    rows.append({**longer, "suite": "fetch-steps6000", "name": longer["name"] + "-steps6000", "max_steps": 6000})
+    same = _fetch_row("fetch", "s4dm", 1e-3, 2, "fetchpush-expert", protocol=q.protocol_of("fetch", "s4dm"))
+    rows.append({**same, "suite": "fetch-notanh", "name": same["name"] + "-notanh"})
+    rows.append(_fetch_row("fetch", "dt", 1e-3, 5, "fetchslide-expert"))
+    text = "\n".join(q.budget_section(rows, tmp_path))
+    # the suite's two seeds: 6 and 8 of 10 at step 2000, none at 1000 (one failed episode each); the longer run 9
+    assert "| fetchpush-expert | S4DM | 2000, 2 | 1000: 0 %, 2000: 70 % | 70 % |" in text, text
+    assert "| fetchpush-expert | S4DM | 6000, 1 | 3000: 0 %, 6000: 90 % | 90 % |" in text, text
+    assert "fetchslide" not in text and text.count("| fetchpush-expert |") == 2  # the notanh run is no budget
+    assert (tmp_path / "budget_fetchpush-expert.png").stat().st_size > 1000
+    assert q.budget_section(rows[:2], tmp_path) == []
