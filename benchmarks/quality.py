@@ -9,6 +9,7 @@ agree episode for episode.
     python benchmarks/quality.py --suite lr        # the learning-rate search (one dataset, one seed)
     python benchmarks/quality.py --suite mujoco    # {hopper, halfcheetah, walker2d} x {medium, medium-replay}
     python benchmarks/quality.py --suite fetch     # {reach, push, pickandplace, slide} x {random, 90-10, expert}
+    python benchmarks/quality.py --suite fetch-long  # the expert sets at 3x the optimiser steps (6000)
     python benchmarks/quality.py --report-only     # tables and plots from results.jsonl alone
 
 Resumable: one JSON row per finished run in `results/quality/results.jsonl`; a second invocation skips the
@@ -48,6 +49,10 @@ MUJOCO = tuple(f"{env}-{kind}" for env in ("hopper", "halfcheetah", "walker2d") 
 FETCH = tuple(
     f"fetch{task}-{kind}" for task in ("reach", "push", "pickandplace", "slide") for kind in ("random", "90-10", "expert")
 )
+# The expert sets again at three times the fetch suite's optimiser steps (suite fetch-long, session 20): at 2000
+# steps S4DM's and DT's held-out losses are still falling, and S4DM fits the expert's phase switches more slowly
+# (fetch_failure_probe.py --teacher-forced); every model gets the longer budget, the fetch suite's table stays.
+FETCH_EXPERT = ("fetchpush-expert", "fetchslide-expert", "fetchpickandplace-expert", "fetchreach-expert")
 LR_DATASET = "hopper-medium"
 # Extended upwards while a model's best was the grid's top (session 9: DT 1e-2, then 3e-2 for DT alone).
 LR_GRID = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2)
@@ -79,9 +84,12 @@ SUITES = {
     "lr": ((LR_DATASET,), 2000, 1000, 10, None, (0,)),
     "mujoco": (MUJOCO, 2000, 500, 10, None, (0, 1, 2)),
     "fetch": (FETCH, 2000, 500, 100, 100, (0, 1, 2)),
+    "fetch-long": (FETCH_EXPERT, 6000, 1000, 100, 100, (0, 1, 2)),
     "fetch-lr": ((FETCH_LR_DATASET,), 2000, 500, 100, 100, (0,)),
 }
 LR_SUITES = {"lr": LR_GRID, "fetch-lr": FETCH_LR_GRID}  # search suite -> its grid
+FETCH_SUITES = ("fetch", "fetch-long")  # the suites that take the Fetch rates and FETCH_PROTOCOL
+LONGER = {"fetch-long": "fetch"}  # suite -> the suite it repeats at a longer budget (the report sets them side by side)
 
 # The seeds' own numbers. Seed 000 Table 1 (D4RL v2 data, max over iterations of the 3-seed mean) and Table 2
 # (% of seed 000's own expert returns, its Table 4); seed 001 Table 2 (DT, best epoch, 100 trials).
@@ -116,10 +124,14 @@ _write_lock = threading.Lock()
 
 
 # ---------------------------------------------------------------------------------------------------- planning
-def run_name(suite: str, dataset: str, model: str, seed: int, lr: float, protocol: tuple[str, ...] = ()) -> str:
+def run_name(suite: str, dataset: str, model: str, seed: int, lr: float, protocol: tuple[str, ...] = (),
+             steps: int | None = None) -> str:
     """A search run's name carries its rate; so does a Fetch run at a rate other than the one the fetch suite's
     first runs used (`FORMER_FETCH_LR`, whose names carry none), so that the two never share a name. Protocol
-    arguments (`FETCH_PROTOCOL`) end it, flag and value: `--dropout 0.1` -> `-dropout0.1`."""
+    arguments (`FETCH_PROTOCOL`) end it, flag and value: `--dropout 0.1` -> `-dropout0.1`. A fetch-long run is
+    named as the fetch run of its cell with its optimiser steps after it (`-steps6000`)."""
+    if suite in LONGER:
+        return run_name(LONGER[suite], dataset, model, seed, lr, protocol) + f"-steps{steps or SUITES[suite][1]}"
     former = suite == "fetch" and lr == FORMER_FETCH_LR[model]
     tag = f"-lr{lr:g}" if suite in LR_SUITES or (suite == "fetch" and not former) else ""
     pairs = zip(protocol[::2], protocol[1::2])
@@ -128,7 +140,7 @@ def run_name(suite: str, dataset: str, model: str, seed: int, lr: float, protoco
 
 def protocol_of(suite: str, model: str) -> tuple[str, ...]:
     """The train.py arguments `suite`'s protocol gives `model` beyond its defaults (its variants' runs too)."""
-    return FETCH_PROTOCOL.get(model, ()) if suite == "fetch" else ()
+    return FETCH_PROTOCOL.get(model, ()) if suite in FETCH_SUITES else ()
 
 
 def _protocol(row: dict) -> tuple[str, ...]:
@@ -228,9 +240,11 @@ def suite_rows(rows: list[dict], suite: str) -> list[dict]:
     """The rows of `suite`'s tables. For Fetch, each model's runs at its chosen Fetch rate only (runs at a former
     rate are listed with the variants), and the search's run of the search dataset stands in for the suite's
     seed-0 run where the suite has none at that rate."""
-    if suite != "fetch":
+    if suite not in FETCH_SUITES:
         return [r for r in rows if r["suite"] == suite]
     lrs = table_rates(rows)
+    if suite != "fetch":
+        return [r for r in rows if r["suite"] == suite and not _former(r, lrs)]
     chosen = [r for r in rows if r["suite"] == "fetch" and not _former(r, lrs)]
     have = {run_key(r) for r in chosen}
     stand_ins = [{**r, "suite": "fetch"} for r in rows
@@ -269,7 +283,7 @@ def plan(args: argparse.Namespace, rows: list[dict]) -> list[dict]:
                     continue  # its Fetch search is unfinished (`learning_rates`); `sweep` says so
                 protocol = protocol_of(args.suite, model)
                 for lr in grid:
-                    name = run_name(args.suite, dataset, model, seed, lr, protocol) + (
+                    name = run_name(args.suite, dataset, model, seed, lr, protocol, steps) + (
                         f"-{args.variant}" if args.variant else ""
                     )
                     runs.append(
@@ -643,8 +657,8 @@ def _last(rows: list[dict], value=None) -> tuple[float, int] | None:
 def goals_section(rows: list[dict]) -> list[str]:
     """Issue #17's goals, each cell and its verdict recomputed from the rows (last iteration, high target, mean
     over seeds): the section a reader looks at first."""
-    mujoco, fetch = _group(rows, "mujoco"), _group(rows, "fetch")
-    if not mujoco and not fetch:
+    mujoco, fetch, long = _group(rows, "mujoco"), _group(rows, "fetch"), _group(rows, "fetch-long")
+    if not mujoco and not fetch and not long:
         return []
 
     def seeds(n: int) -> str:
@@ -693,11 +707,15 @@ def goals_section(rows: list[dict]) -> list[str]:
     # Fetch: S4DM's success within 50 steps
     asks = [(f"fetch{t}-expert", g) for t, g in GOALS_FETCH_EXPERT_50.items()]
     asks.append(("fetchreach-random", GOAL_FETCH_RANDOM_REACH_50))
+    budgets = [(fetch, "")] + [(long, f", {SUITES['fetch-long'][1]} steps")] * bool(long)
     for dataset, goal in asks:
-        last = _last(fetch.get((dataset, "s4dm"), []), value=success_within(50))
-        cell = "—" if last is None else f"{100 * last[0]:.0f} % ({seeds(last[1])})"
-        verdict = "not yet measured" if last is None else ("yes" if 100 * last[0] >= goal else "no")
-        lines.append(f"| {dataset}: S4DM success within 50 steps ≥ {goal} % | {cell} | {verdict} |")
+        for groups, at in budgets:
+            if at and dataset not in SUITES["fetch-long"][0]:
+                continue
+            last = _last(groups.get((dataset, "s4dm"), []), value=success_within(50))
+            cell = "—" if last is None else f"{100 * last[0]:.0f} % ({seeds(last[1])})"
+            verdict = "not yet measured" if last is None else ("yes" if 100 * last[0] >= goal else "no")
+            lines.append(f"| {dataset}{at}: S4DM success within 50 steps ≥ {goal} % | {cell} | {verdict} |")
     return lines + [""]
 
 
@@ -719,14 +737,20 @@ def _protocols() -> str:
     return ", ".join(f"{m} {' '.join(FETCH_PROTOCOL[m])}" for m in MODELS if FETCH_PROTOCOL.get(m)) or "none"
 
 
-def fetch_section(rows: list[dict], out: Path) -> list[str]:
-    groups = _group(rows, "fetch")
+def fetch_section(rows: list[dict], out: Path, suite: str = "fetch") -> list[str]:
+    """The seed 001 Table 2 layout for `suite` (fetch, or fetch-long: the expert sets at a longer budget), with one
+    success PNG per dataset (`success_DATASET.png`; fetch-long's `success_DATASET_steps6000.png`)."""
+    groups = _group(rows, suite)
     if not groups:
         return []
+    datasets, steps = SUITES[suite][0], SUITES[suite][1]
+    title = ("## Fetch (seed 001 Table 2 layout)" if suite == "fetch" else
+             f"## Fetch expert data at {steps} optimiser steps (suite {suite}; seed 001 Table 2 layout)")  # fmt: skip
+    png = (lambda d: f"success_{d}.png") if suite == "fetch" else (lambda d: f"success_{d}_steps{steps}.png")
     lines = [
-        "## Fetch (seed 001 Table 2 layout)",
+        title,
         "",
-        "Success within 0.05 of the goal at some step before 50 / 100 steps over 100 trials, at the best "
+        f"{steps} optimiser steps. Success within 0.05 of the goal at some step before 50 / 100 steps over 100 trials, at the best "
         "evaluation (by 50-step success) and the last; mean over seeds; high target, and the last evaluation at "
         "the low target (twice as far from 0) beside it, as seed 000 shows both. \"At the goal at the end\": within "
         "0.05 at the trial's last (100th) step, gymnasium-robotics' `is_success` there, the usual HER-style "
@@ -738,7 +762,7 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
         "100 steps last | At the goal at the end, last | Average return last | Data mean return | Seed 001 DT 50 / 100 |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for dataset in FETCH:
+    for dataset in (d for d in FETCH if d in datasets):
         task, kind = dataset[len("fetch"):].split("-", 1)
         present = [m for m in MODELS if groups.get((dataset, m))]
         for m in present:
@@ -759,10 +783,10 @@ def fetch_section(rows: list[dict], out: Path) -> list[str]:
             )
         models = {m: groups.get((dataset, m), []) for m in MODELS}
         if any(models.values()):
-            _plot(models, out / f"success_{dataset}.png", f"{dataset}: success within 50 steps",
+            _plot(models, out / png(dataset), f"{dataset}: success within 50 steps ({steps} steps)",
                   "success rate (mean ± s.e. over seeds)", None, value=success_within(50))  # fmt: skip
     figures = ["", "Success (50 steps) against evaluation, one PNG per task and dataset:", ""]
-    figures += [f"![{d}](success_{d}.png)" for d in FETCH if (out / f"success_{d}.png").is_file()]
+    figures += [f"![{d}]({png(d)})" for d in FETCH if d in datasets and (out / png(d)).is_file()]
     return lines + figures + [""]
 
 
@@ -881,18 +905,23 @@ def budget_section(rows: list[dict], out: Path) -> list[str]:
     one table and one PNG (`budget_DATASET.png`) per dataset. Fetch: success within 50 steps; MuJoCo: return."""
     longer: dict[str, dict[str, tuple[list[dict], list[dict]]]] = defaultdict(dict)  # dataset -> model -> (suite, longer)
     for r in rows:
-        bases = [b for b in SUITES if r["suite"] != b and r["suite"].startswith(b + "-")]
-        if not bases:
-            continue
-        base = max(bases, key=len)  # fetch-lr-TAG is a fetch-lr variant, not a fetch one
+        if r["suite"] in LONGER:
+            if r not in suite_rows(rows, r["suite"]):
+                continue
+            base = LONGER[r["suite"]]
+        else:
+            bases = [b for b in SUITES if r["suite"] != b and r["suite"].startswith(b + "-")]
+            if not bases:
+                continue
+            base = max(bases, key=len)  # fetch-lr-TAG is a fetch-lr variant, not a fetch one
         suite = [s for s in suite_rows(rows, base) if s["dataset"] == r["dataset"] and s["model"] == r["model"]]
         if suite and r["max_steps"] > max(s["max_steps"] for s in suite):
             longer[r["dataset"]].setdefault(r["model"], (suite, []))[1].append(r)
     if not longer:
         return []
     lines = ["## Budget", "",
-             "Variant runs with more optimiser steps, beside the suite's runs of the same dataset and model (its own "
-             "budget, every seed it has); each evaluation's mean over seeds, high target. The learning-rate schedule "
+             "Runs with more optimiser steps (suite fetch-long, and longer-budget variants), beside the suite's runs of "
+             "the same dataset and model (its own budget, every seed it has); each evaluation's mean over seeds, high target. The learning-rate schedule "
              "(warm-up over 10 %, then linear decay) stretches with the budget, so the two curves part before the "
              "shorter one ends.", "",
              "| data | model | budget (steps, seeds) | each evaluation: step value | last |", "|---|---|---|---|---:|"]  # fmt: skip
@@ -998,10 +1027,11 @@ def report(out: Path) -> Path:
 
     lines = ["# Decision quality: seed 000 Table 1 and seed 001 Table 2, rebuilt", ""]
     lines += [f"{len(rows)} runs in `results.jsonl`; every cell below is recomputed from it by "
-              "`python benchmarks/quality.py --report-only`.", ""]  # fmt: skip
+              "`python benchmarks/quality.py --report-only`. The probes and ablations behind them, each with its "
+              "command: [FINDINGS.md](FINDINGS.md).", ""]  # fmt: skip
     lines += goals_section(rows) + text("PLAN.md")
-    for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out), start_target_section(out),
-                    budget_section(rows, out), variants_section(rows), checks_section(rows)):
+    for section in (lr_section(rows), mujoco_section(rows, out), fetch_section(rows, out), fetch_section(rows, out, "fetch-long"),
+                    start_target_section(out), budget_section(rows, out), variants_section(rows), checks_section(rows)):
         lines += section
     lines += text("HISTORY.md")
     path = out / "README.md"

@@ -424,3 +424,47 @@ def test_a_longer_budget_is_shown_beside_the_suites_runs(tmp_path):
     assert "fetchslide" not in text and text.count("| fetchpush-expert |") == 2  # the notanh run is no budget
     assert (tmp_path / "budget_fetchpush-expert.png").stat().st_size > 1000
     assert q.budget_section(rows[:2], tmp_path) == []
+
+
+def test_the_long_fetch_suite_repeats_the_expert_sets_at_three_times_the_steps(tmp_path, capsys):
+    """Suite fetch-long: the four expert sets, every model, 6000 steps evaluated every 1000, the Fetch rates and
+    protocol; each run named as its fetch cell with `-steps6000`; its rows get their own table, its goals their own
+    lines, and the budget section sets them beside the fetch suite's runs of the same cell."""
+    from benchmarks import quality as q
+
+    rows = [_fetch_row("fetch-lr", m, lr, s) for m in q.MODELS for lr, s in zip(q.FETCH_LR_GRID, (6, 9, 7, 8))]
+    rows.append(_fetch_row("fetch", "s4dm", 1e-3, 7, "fetchpush-expert", protocol=q.protocol_of("fetch", "s4dm")))
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    q.main(["--out", str(tmp_path), "--suite", "fetch-long", "--dry-run"])
+    todo = capsys.readouterr().out
+    assert "36 runs to go" in todo, todo
+    assert "fetchpush-expert-s4dm-lr0.001-s0-dropout0.1-steps6000 lr 0.001, 6000 steps" in todo
+    assert "fetchreach-expert-bc-lr0.001-s2-steps6000 lr 0.001, 6000 steps" in todo
+    assert "fetchreach-random" not in todo and "fetchpush-90-10" not in todo
+    args = argparse.Namespace(suite="fetch-long", datasets=["fetchslide-expert"], seeds=[0], max_steps=None,
+                              eval_every=None, eval_episodes=None, models=["s4dm"], learning_rates=None,
+                              variant=None, size=None, batch_size=64, train_args=None)  # fmt: skip
+    (run,) = q.plan(args, rows)
+    argv = q.train_argv(run, "ds", tmp_path)
+    for flag, value in (("--max_steps", "6000"), ("--eval_steps", "1000"), ("--dropout", "0.1"),
+                        ("--learning_rate", "0.001"), ("--eval_episodes", "100")):  # fmt: skip
+        assert argv[argv.index(flag) + 1] == value, flag
+
+    long = _fetch_row("fetch-long", "s4dm", 1e-3, 9, "fetchpush-expert", protocol=q.protocol_of("fetch", "s4dm"))
+    long["evaluations"] = [{**e, "step": 3 * e["step"]} for e in long["evaluations"]]
+    rows.append({**long, "max_steps": 6000, "data": {"return_mean": -2.85}})
+    assert long["name"] == "fetchpush-expert-s4dm-lr0.001-s0-dropout0.1-steps6000"
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    q.main(["--out", str(tmp_path), "--suite", "fetch-long", "--dry-run"])
+    assert "35 runs to go" in capsys.readouterr().out
+    assert [r["name"] for r in q.suite_rows(rows, "fetch-long")] == [long["name"]]
+    assert long["name"] not in [r["name"] for r in q.suite_rows(rows, "fetch")]
+    goals = "\n".join(q.goals_section(rows))
+    assert "| fetchpush-expert: S4DM success within 50 steps ≥ 90 % | 70 % (1 seed) | no |" in goals, goals
+    assert "| fetchpush-expert, 6000 steps: S4DM success within 50 steps ≥ 90 % | 90 % (1 seed) | yes |" in goals
+    table = "\n".join(q.fetch_section(rows, tmp_path, "fetch-long"))
+    assert "## Fetch expert data at 6000 optimiser steps" in table and "| push | expert | S4DM | 1 |" in table
+    assert (tmp_path / "success_fetchpush-expert_steps6000.png").is_file()
+    budget = "\n".join(q.budget_section(rows, tmp_path))
+    assert "| fetchpush-expert | S4DM | 6000, 1 | 3000: 0 %, 6000: 90 % | 90 % |" in budget, budget
+    assert "| fetchpush-expert | S4DM | 2000, 1 | 1000: 0 %, 2000: 70 % | 70 % |" in budget
