@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import argparse
 
-from transformers import DecisionTransformerConfig, DecisionTransformerModel
+from transformers import DecisionTransformerModel
 
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
+from hf_s4dm.models.dt import dt_config
 
 
 def count(model) -> int:
@@ -25,7 +26,7 @@ def main(argv: list[str] | None = None) -> None:
     rows = [
         (
             "DecisionTransformerModel (hidden 128, 3 layers, 1 head)",
-            DecisionTransformerModel(DecisionTransformerConfig(**dims, hidden_size=128, n_layer=3, n_head=1)),
+            DecisionTransformerModel(dt_config(max_length=20, dropout=0.1, **dims, hidden_size=128, n_layer=3, n_head=1)),
         ),
         (
             "S4DM, DT-sized (hidden 128, 3 layers, d_state 64, dplr)",

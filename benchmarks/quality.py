@@ -934,7 +934,7 @@ def budget_section(rows: list[dict], out: Path) -> list[str]:
             if m not in by_model:
                 continue
             suite, runs = by_model[m]
-            for tag, rs in (("suite", suite), ("longer", runs)):
+            for rs in (suite, runs):
                 points = curve(rs, value=value)
                 if not points:
                     continue

@@ -19,10 +19,11 @@ import os
 import time
 
 import torch
-from transformers import DecisionTransformerConfig, DecisionTransformerModel
+from transformers import DecisionTransformerModel
 
 import hf_s4dm.models.s4dm.modeling_s4dm as modeling
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
+from hf_s4dm.models.dt import dt_config
 from hf_s4dm.models.s4dm.ssm.ssm_compile import AOTI_ENV_VAR
 
 STATE_DIM, ACT_DIM, K = 11, 3, 20
@@ -56,8 +57,8 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)
     dt = DecisionTransformerModel(
-        DecisionTransformerConfig(state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3, n_head=1,
-                                  n_positions=3 * 1024, max_ep_len=4096)
+        dt_config(max_length=1024, dropout=0.1, state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3,
+                  n_head=1, max_ep_len=4096)
     ).eval()  # fmt: skip
     batch = {
         "states": torch.randn(1, K, STATE_DIM), "actions": torch.randn(1, K, ACT_DIM), "rewards": torch.zeros(1, K, 1),

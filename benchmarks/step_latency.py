@@ -22,9 +22,10 @@ import dataclasses
 import time
 
 import torch
-from transformers import DecisionTransformerConfig, DecisionTransformerModel
+from transformers import DecisionTransformerModel
 
 from hf_s4dm import S4DecisionConfig, S4DecisionModel
+from hf_s4dm.models.dt import dt_config
 from hf_s4dm.models.s4dm import modeling_s4dm
 
 STATE_DIM, ACT_DIM, K = 11, 3, 20
@@ -119,9 +120,9 @@ def main() -> None:
     device = torch.device(args.device)
     max_len = max(args.t) + 1
     dt = DecisionTransformerModel(
-        DecisionTransformerConfig(
-            state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3, n_head=1,
-            n_positions=3 * max_len, max_ep_len=max(4096, max_len),
+        dt_config(
+            max_length=max_len, dropout=0.1, state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3,
+            n_head=1, max_ep_len=max(4096, max_len),
         )
     ).to(device).eval()  # fmt: skip
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {args.threads} thread(s)"

@@ -32,11 +32,13 @@ def _rss_mb() -> float:
 
 
 def _dt(K: int):
-    from transformers import DecisionTransformerConfig, DecisionTransformerModel
+    from transformers import DecisionTransformerModel
+
+    from hf_s4dm.models.dt import dt_config
 
     return DecisionTransformerModel(
-        DecisionTransformerConfig(state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3, n_head=1,
-                                  n_positions=max(1024, 3 * K), max_ep_len=max(4096, K))
+        dt_config(max_length=K, dropout=0.1, state_dim=STATE_DIM, act_dim=ACT_DIM, hidden_size=128, n_layer=3,
+                  n_head=1, max_ep_len=max(4096, K))
     )  # fmt: skip
 
 

@@ -393,3 +393,18 @@ def test_step_follows_every_weight_change(mode, init, how):
     after = run_steps(model, batch)
     assert (conv - before).abs().max().item() > 1e-3  # the change did change the policy
     assert (conv - after).abs().max().item() <= 1e-4
+
+
+def test_the_stock_dt_config_loads_without_token_id_warnings(tmp_path, capsys):
+    """transformers warns on every load of a DecisionTransformerConfig whose GPT-2 bos/eos id (50256) lies outside
+    its vocabulary of 1; the project's DT config has no token ids, so a saved DT loads silently."""
+    from transformers import DecisionTransformerModel
+
+    from hf_s4dm.models.dt import dt_config
+
+    config = dt_config(max_length=4, dropout=0.1, state_dim=3, act_dim=2, hidden_size=8, n_layer=1, n_head=1)
+    DecisionTransformerModel(config).save_pretrained(tmp_path)
+    capsys.readouterr()
+    loaded = DecisionTransformerModel.from_pretrained(tmp_path)
+    assert (loaded.config.bos_token_id, loaded.config.eos_token_id) == (None, None)
+    assert "token_id" not in capsys.readouterr().err

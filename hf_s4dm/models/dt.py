@@ -20,6 +20,9 @@ def n_positions(max_length: int) -> int:
 def dt_config(*, max_length: int, dropout: float, **sizes: int) -> DecisionTransformerConfig:
     """The stock config for contexts of up to `max_length` steps (at least GPT-2's 1024 positions, as the DT
     reference), `dropout` on residuals, embeddings and attention; `sizes`: state_dim, act_dim, max_ep_len,
-    hidden_size, n_layer, n_head, action_tanh."""
+    hidden_size, n_layer, n_head, action_tanh. No token ids: the stock config's GPT-2 bos/eos id 50256 lies
+    outside its vocabulary of 1, and transformers warns about it on every load; a decision model has no tokens."""
     positions = max(1024, n_positions(max_length))
-    return DecisionTransformerConfig(**sizes, n_positions=positions, **dict.fromkeys(DROPOUT_FIELDS, dropout))
+    return DecisionTransformerConfig(
+        **sizes, n_positions=positions, bos_token_id=None, eos_token_id=None, **dict.fromkeys(DROPOUT_FIELDS, dropout)
+    )
