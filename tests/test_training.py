@@ -464,6 +464,33 @@ def test_grid_search_through_the_trainer_resumes_and_tabulates(minari_dir, tmp_p
     assert len([t for t in optuna.load_study(study_name="hf_s4dm-grid", storage=again["storage"]).get_trials()]) == 4
 
 
+def test_a_grid_point_killed_mid_run_runs_again_first(tmp_path):
+    """A trial left RUNNING by a killed process is failed and its point queued again: it is still counted as to
+    do, and the next trial of the study (the grid sampler would otherwise pick another point) runs it."""
+    import optuna
+
+    from hf_s4dm.training import hp_search
+
+    space = {"learning_rate": [1e-3, 1e-2, 1e-1], "d_state": [8, 16]}
+    kwargs = hp_search.study_kwargs(space, tmp_path, None)
+    study = optuna.create_study(direction="maximize", **kwargs)
+    suggest = hp_search.hp_space_fn(space)
+    done = study.ask()
+    study.tell(done, sum(suggest(done).values()))
+    killed = study.ask()
+    killed_params = suggest(killed)  # never told: its process died
+    assert hp_search.remaining_trials(space, kwargs) == 5
+    assert hp_search.requeue_killed(space, kwargs) == [killed_params]
+    assert hp_search.requeue_killed(space, kwargs) == []  # nothing twice
+    study = optuna.load_study(study_name=kwargs["study_name"], storage=kwargs["storage"], sampler=kwargs["sampler"])
+    assert study.trials[killed.number].state == optuna.trial.TrialState.FAIL
+    assert hp_search.remaining_trials(space, kwargs) == 5
+    study.optimize(lambda trial: sum(suggest(trial).values()), n_trials=1)
+    assert study.trials[-1].params == killed_params
+    assert study.trials[-1].state == optuna.trial.TrialState.COMPLETE
+    assert hp_search.remaining_trials(space, kwargs) == 4
+
+
 def test_a_fetch_run_records_its_start_targets(minari_dir, tmp_path):
     """A Fetch training run records the returns its episodes earned by start distance in the checkpoint, so the
     checkpoint alone can ask each episode for its own target ("start"); a checkpoint without one says what to do."""

@@ -4,7 +4,7 @@
 object of lists, default seed 000's grid: learning rate x d_state x n_layer), the objective (the last
 evaluation's normalised score, as the Trainer reports it after every evaluation) and an optuna study in a
 SQLite file in the output folder. The study is resumable: a second invocation with the same space runs only
-the grid points not finished yet (one killed mid-run is retried once every other point has started).
+the grid points not completed yet (one killed mid-run is queued again and runs first: `requeue_killed`).
 Intermediate values (one per evaluation) give the table's *Max* column, the final value its *Last iteration*.
 """
 
@@ -103,7 +103,7 @@ def study_kwargs(space: dict[str, list], output_dir: str | Path, storage: str | 
 
 
 def remaining_trials(space: dict[str, list], kwargs: dict[str, Any]) -> int:
-    """Grid points of `space` not finished in the stored study yet."""
+    """Grid points of `space` not completed in the stored study yet."""
     import optuna
 
     try:
@@ -113,9 +113,36 @@ def remaining_trials(space: dict[str, list], kwargs: dict[str, Any]) -> int:
     done = {
         tuple(sorted(t.params.items()))
         for t in study.get_trials(deepcopy=False)
-        if t.state.is_finished() and set(t.params) == set(space)
+        if t.state == optuna.trial.TrialState.COMPLETE and set(t.params) == set(space)
     }
     return grid_size(space) - len(done)
+
+
+def requeue_killed(space: dict[str, list], kwargs: dict[str, Any]) -> list[dict]:
+    """Trials left RUNNING by a process that was killed (call it holding the output folder's lock, so that no live
+    process owns them) are marked FAIL and their points queued again, to run first. Without this the grid sampler
+    retries such a point only after every other point has started. Returns the requeued parameters."""
+    import optuna
+
+    try:
+        study = optuna.load_study(study_name=kwargs["study_name"], storage=kwargs["storage"])
+    except KeyError:  # no such study yet
+        return []
+    trials = study.get_trials(deepcopy=False)
+    completed = {tuple(sorted(t.params.items())) for t in trials if t.state == optuna.trial.TrialState.COMPLETE}
+    waiting = [t for t in trials if t.state == optuna.trial.TrialState.WAITING]
+    queued: list[dict] = []
+    for t in trials:
+        if t.state != optuna.trial.TrialState.RUNNING or set(t.params) != set(space):
+            continue
+        study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+        key = tuple(sorted(t.params.items()))
+        if key in completed or any(w.params == t.params or w.system_attrs.get("fixed_params") == t.params
+                                   for w in waiting) or t.params in queued:  # fmt: skip
+            continue
+        study.enqueue_trial(dict(t.params))
+        queued.append(dict(t.params))
+    return queued
 
 
 def write_table(storage: str, out_md: str | Path, study_name: str = "hf_s4dm-grid") -> Path:

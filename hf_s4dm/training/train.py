@@ -375,6 +375,9 @@ def run_search(
     """`Trainer.hyperparameter_search` over the grid `space` (the points not finished yet, at most `max_trials` of
     them when > 0), then the table."""
     kwargs = hp_search.study_kwargs(space, output_dir, storage)
+    if trainer.is_world_process_zero():  # it holds the output folder's lock: a RUNNING trial here was killed
+        for params in hp_search.requeue_killed(space, kwargs):
+            logger.warning("grid search: the point %s was killed mid-run; it runs again first", params)
     todo = hp_search.remaining_trials(space, kwargs)
     logger.info("grid search: %d of %d points to go (study %s)", todo, hp_search.grid_size(space), kwargs["storage"])
     now = min(todo, max_trials) if max_trials > 0 else todo
