@@ -885,11 +885,12 @@ def variants_section(rows: list[dict]) -> list[str]:
         return []
     lines = ["## Variants", "", "Runs with other `examples/train.py` arguments than their suite's (`--variant`), and "
              "Fetch runs at a former learning rate; they take no part in the tables above.", "",
-             "| run | arguments | lr | last return (high target) | Fetch: success in 50 steps, each evaluation | wall s |",
+             "| run | arguments (a later one wins) | lr | last return (high target) | Fetch: success in 50 steps, each evaluation | wall s |",
              "|---|---|---:|---:|---|---:|"]  # fmt: skip
     for r in variants:
         extra = " ".join(r.get("extra") or []) or r.get("note", "")
-        extra = "; ".join(x for x in (extra, " ".join(_protocol(r)) if r["suite"] not in SUITES else "") if x)
+        # in the order train.py reads them: the suite's protocol, then the variant's own (the later one wins)
+        extra = ", then ".join(x for x in (" ".join(_protocol(r)) if r["suite"] not in SUITES else "", extra) if x)
         fetch = r["name"].startswith("fetch")
         success = (
             " / ".join(f"{100 * v:.0f} %" for _, v, _, _ in curve([r], value=success_within(50))) if fetch else "—"
