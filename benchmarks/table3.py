@@ -5,7 +5,7 @@ through `Trainer.hyperparameter_search` (optuna grid sampler, resumable), at the
     python benchmarks/table3.py --report-only     # the table from the studies as they stand
 
 Every point trains through the real `examples/train.py --hp_search true` (one optuna study in
-`results/table3/grid/hp_search.db`; a rerun runs only the points not completed, and one killed mid-run is queued again and runs first)
+`results/table3/grid/hp_search.db`; a rerun runs only the points not completed, and one killed mid-run, or pruned by the study as it was before session 24, is queued again and runs first; no point is pruned)
 on the rebuilt walker2d-medium-replay (400 episodes, the quality sweep's), K = 20, batch 64, `STEPS` optimiser
 steps with warm-up and linear decay, evaluated every `EVAL_EVERY` steps (the iterations of the Max column; the
 last is the Last iteration) on 10 episodes at the high target 5000 and the low 2500, seeds 10000+, 1 torch thread.

@@ -480,8 +480,8 @@ def test_a_grid_point_killed_mid_run_runs_again_first(tmp_path):
     killed = study.ask()
     killed_params = suggest(killed)  # never told: its process died
     assert hp_search.remaining_trials(space, kwargs) == 5
-    assert hp_search.requeue_killed(space, kwargs) == [killed_params]
-    assert hp_search.requeue_killed(space, kwargs) == []  # nothing twice
+    assert hp_search.requeue_unfinished(space, kwargs) == [(killed_params, "killed")]
+    assert hp_search.requeue_unfinished(space, kwargs) == []  # nothing twice
     study = optuna.load_study(study_name=kwargs["study_name"], storage=kwargs["storage"], sampler=kwargs["sampler"])
     assert study.trials[killed.number].state == optuna.trial.TrialState.FAIL
     assert hp_search.remaining_trials(space, kwargs) == 5
@@ -489,6 +489,66 @@ def test_a_grid_point_killed_mid_run_runs_again_first(tmp_path):
     assert study.trials[-1].params == killed_params
     assert study.trials[-1].state == optuna.trial.TrialState.COMPLETE
     assert hp_search.remaining_trials(space, kwargs) == 4
+
+
+def test_the_grid_never_prunes_a_point(tmp_path):
+    """Every grid point trains its whole budget: a point whose first evaluation is below the median of five done
+    points (optuna's default pruner stops it there) is not pruned, so the table has its Last iteration."""
+    import optuna
+
+    from hf_s4dm.training import hp_search
+
+    space = {"learning_rate": [1e-4, 1e-3, 1e-2], "d_state": [8, 16]}
+    kwargs = hp_search.study_kwargs(space, tmp_path, None)
+    study = optuna.create_study(direction="maximize", **kwargs)
+    suggest = hp_search.hp_space_fn(space)
+    for value in (30.0, 31.0, 32.0, 33.0, 34.0):
+        trial = study.ask()
+        suggest(trial)
+        trial.report(value, step=500)
+        study.tell(trial, value)
+    slow = study.ask()  # a deep model: far below the others at its first evaluation
+    suggest(slow)
+    slow.report(1.0, step=500)
+    assert not slow.should_prune()
+    assert optuna.create_study(direction="maximize").pruner.prune(study, study.trials[-1])  # the default would
+
+
+def test_points_pruned_by_an_old_study_run_again_to_their_last_evaluation(minari_dir, tmp_path):
+    """A study made while optuna's default pruner was on has points stopped at their first evaluation, and every
+    grid point started: a rerun queues each pruned point and trains it to the end, though the grid sampler stops
+    the study after each trial once the grid is exhausted (so `run_search` calls the search again)."""
+    import optuna
+
+    from hf_s4dm.training import hp_search
+
+    out = tmp_path / "grid"
+    space = {"learning_rate": [1e-3, 1e-2], "d_state": [8, 16]}
+    kwargs = hp_search.study_kwargs(space, out, None)
+    study = optuna.create_study(direction="maximize", **kwargs)
+    suggest = hp_search.hp_space_fn(space)
+    pruned = []
+
+    def objective(trial):  # two points finished, two pruned at step 2 of 4
+        params = suggest(trial)
+        trial.report(float(trial.number), step=2)
+        if trial.number >= 2:
+            pruned.append(params)
+            raise optuna.TrialPruned()
+        return float(trial.number)
+
+    study.optimize(objective, n_trials=4)
+    assert hp_search.remaining_trials(space, kwargs) == 2
+    argv = base_args(out, "s4dm", 4) + [
+        "--eval_steps", "2", "--save_strategy", "no", "--hp_search", "true", "--hp_space", json.dumps(space),
+    ]  # fmt: skip
+    main(argv)
+    study = optuna.load_study(study_name=kwargs["study_name"], storage=kwargs["storage"])
+    rerun = [t for t in study.trials[4:] if t.state == optuna.trial.TrialState.COMPLETE]
+    assert sorted(tuple(sorted(t.params.items())) for t in rerun) == sorted(tuple(sorted(p.items())) for p in pruned)
+    assert all(sorted(t.intermediate_values) == [2, 4] for t in rerun)  # the whole budget, both evaluations
+    assert hp_search.remaining_trials(space, kwargs) == 0
+    assert len(study.trials) == 6  # nothing ran twice
 
 
 def test_a_fetch_run_records_its_start_targets(minari_dir, tmp_path):

@@ -4,8 +4,11 @@
 object of lists, default seed 000's grid: learning rate x d_state x n_layer), the objective (the last
 evaluation's normalised score, as the Trainer reports it after every evaluation) and an optuna study in a
 SQLite file in the output folder. The study is resumable: a second invocation with the same space runs only
-the grid points not completed yet (one killed mid-run is queued again and runs first: `requeue_killed`).
-Intermediate values (one per evaluation) give the table's *Max* column, the final value its *Last iteration*.
+the grid points not completed yet (one killed mid-run, or pruned by a study made before pruning was off, is queued
+again and runs first: `requeue_unfinished`). Every point trains its whole budget (no pruner): the table needs each
+point's *Last iteration*, and optuna's default median pruner would stop the deep models, which learn slower, at
+their first evaluation. Intermediate values (one per evaluation) give the table's *Max* column, the final value its
+*Last iteration*.
 """
 
 from __future__ import annotations
@@ -90,12 +93,16 @@ def objective(metrics: dict[str, float]) -> float:
 
 
 def study_kwargs(space: dict[str, list], output_dir: str | Path, storage: str | None) -> dict[str, Any]:
-    """optuna.create_study arguments: a grid sampler over `space`, a persistent study that a rerun resumes."""
+    """optuna.create_study arguments: a grid sampler over `space`, no pruner (every point runs its whole budget), a
+    persistent study that a rerun resumes."""
     import optuna
 
     Path(output_dir).mkdir(parents=True, exist_ok=True)
     return {
         "sampler": optuna.samplers.GridSampler(space, seed=0),
+        # optuna.create_study's default is a MedianPruner: after 5 points it stops any point whose evaluation falls
+        # below the median of the points done at that step, which cut seed 000's best point at half its budget.
+        "pruner": optuna.pruners.NopPruner(),
         "storage": storage or f"sqlite:///{Path(output_dir).resolve() / STUDY_FILE}",
         "study_name": "hf_s4dm-grid",
         "load_if_exists": True,
@@ -118,31 +125,46 @@ def remaining_trials(space: dict[str, list], kwargs: dict[str, Any]) -> int:
     return grid_size(space) - len(done)
 
 
-def requeue_killed(space: dict[str, list], kwargs: dict[str, Any]) -> list[dict]:
-    """Trials left RUNNING by a process that was killed (call it holding the output folder's lock, so that no live
-    process owns them) are marked FAIL and their points queued again, to run first. Without this the grid sampler
-    retries such a point only after every other point has started. Returns the requeued parameters."""
+def requeue_unfinished(space: dict[str, list], kwargs: dict[str, Any]) -> list[tuple[dict, str]]:
+    """Queue again, to run first, the points that never got their whole budget through no fault of their own:
+
+    - a trial left RUNNING by a process that was killed ("killed"; call this holding the output folder's lock, so
+      that no live process owns it) is marked FAIL;
+    - a trial PRUNED ("pruned"; studies made before `study_kwargs` turned the pruner off).
+
+    A point with a COMPLETE or a WAITING trial is left alone, and a trial that FAILED with an error is not retried
+    (it would fail again first on every rerun). Without this the grid sampler, which counts every finished trial as
+    a visited point, would never run such a point again. Returns (parameters, why) for each point queued."""
     import optuna
 
+    state = optuna.trial.TrialState
     try:
         study = optuna.load_study(study_name=kwargs["study_name"], storage=kwargs["storage"])
     except KeyError:  # no such study yet
         return []
-    trials = study.get_trials(deepcopy=False)
-    completed = {tuple(sorted(t.params.items())) for t in trials if t.state == optuna.trial.TrialState.COMPLETE}
-    waiting = [t for t in trials if t.state == optuna.trial.TrialState.WAITING]
-    queued: list[dict] = []
+    trials = [t for t in study.get_trials(deepcopy=False) if set(t.params) == set(space)]
+    settled = {_key(t.params) for t in trials if t.state == state.COMPLETE}
+    settled |= {_key(t.system_attrs.get("fixed_params") or t.params)
+                for t in study.get_trials(deepcopy=False, states=(state.WAITING,))}  # fmt: skip
+    queued: list[tuple[dict, str]] = []
     for t in trials:
-        if t.state != optuna.trial.TrialState.RUNNING or set(t.params) != set(space):
+        if t.state == state.RUNNING:
+            study.tell(t.number, state=state.FAIL)
+            why = "killed"
+        elif t.state == state.PRUNED:
+            why = "pruned"
+        else:
             continue
-        study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-        key = tuple(sorted(t.params.items()))
-        if key in completed or any(w.params == t.params or w.system_attrs.get("fixed_params") == t.params
-                                   for w in waiting) or t.params in queued:  # fmt: skip
+        if _key(t.params) in settled:
             continue
+        settled.add(_key(t.params))
         study.enqueue_trial(dict(t.params))
-        queued.append(dict(t.params))
+        queued.append((dict(t.params), why))
     return queued
+
+
+def _key(params: dict) -> tuple:
+    return tuple(sorted(params.items()))
 
 
 def write_table(storage: str, out_md: str | Path, study_name: str = "hf_s4dm-grid") -> Path:

@@ -376,12 +376,15 @@ def run_search(
     them when > 0), then the table."""
     kwargs = hp_search.study_kwargs(space, output_dir, storage)
     if trainer.is_world_process_zero():  # it holds the output folder's lock: a RUNNING trial here was killed
-        for params in hp_search.requeue_killed(space, kwargs):
-            logger.warning("grid search: the point %s was killed mid-run; it runs again first", params)
+        for params, why in hp_search.requeue_unfinished(space, kwargs):
+            logger.warning("grid search: the point %s was %s before its last evaluation; it runs again first", params, why)
+    left = max_trials if max_trials > 0 else None
     todo = hp_search.remaining_trials(space, kwargs)
     logger.info("grid search: %d of %d points to go (study %s)", todo, hp_search.grid_size(space), kwargs["storage"])
-    now = min(todo, max_trials) if max_trials > 0 else todo
-    if now:
+    # The grid sampler stops the study after any trial once every grid point has been started, so queued points
+    # left over at the end run one per call: call again while a call completes points.
+    while todo and left != 0:
+        now = todo if left is None else min(todo, left)
         trainer.hyperparameter_search(
             hp_space=hp_search.hp_space_fn(space),
             compute_objective=hp_search.objective,
@@ -390,6 +393,11 @@ def run_search(
             backend="optuna",
             **kwargs,
         )
+        before, todo = todo, hp_search.remaining_trials(space, kwargs)
+        if todo >= before:  # nothing completed: what is left failed with an error (see the log), or is not runnable
+            break
+        if left is not None:
+            left = max(left - (before - todo), 0)
     if not trainer.is_world_process_zero():
         return {}
     table = hp_search.write_table(kwargs["storage"], Path(output_dir) / "hp_search.md")
