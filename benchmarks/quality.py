@@ -875,6 +875,50 @@ def fetch_lr_section(rows: list[dict]) -> list[str]:
     return lines + [""]
 
 
+def base_suite(suite: str) -> str | None:
+    """The suite a variant's suite (SUITE-TAG) belongs to; None for a suite of its own."""
+    bases = [b for b in SUITES if suite != b and suite.startswith(b + "-")]
+    return max(bases, key=len) if bases else None  # fetch-lr-TAG is a fetch-lr variant, not a fetch one
+
+
+def variant_means(rows: list[dict]) -> list[str]:
+    """Each variant with 2 or more seeds beside its suite's runs of the same dataset, model, budget and seeds:
+    the max over iterations of the seed mean (its step) and the last iteration, mean ± s.e. over seeds, high
+    target; MuJoCo also D4RL-normalised. This is the test a variant passes before it becomes a default."""
+    from hf_s4dm.envs.specs import normalized_score
+
+    groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    for r in rows:
+        if r["suite"] not in SUITES and base_suite(r["suite"]) is not None:
+            groups[(r["suite"], r["dataset"], r["model"])].append(r)
+    out = []
+    for (suite, dataset, model), runs in sorted(groups.items()):
+        seeds = sorted(r["seed"] for r in runs)
+        base = [s for s in suite_rows(rows, base_suite(suite)) if s["dataset"] == dataset and s["model"] == model
+                and s["seed"] in seeds and s["max_steps"] == runs[0]["max_steps"]]  # fmt: skip
+        if len(seeds) < 2 or sorted(s["seed"] for s in base) != seeds:
+            continue
+        fetch = dataset.startswith("fetch")
+        value = success_within(50) if fetch else None
+        cells = []
+        for rs in (runs, base):
+            points = curve(rs, value=value)
+            best, last = _cell(points, digits=0, pct=fetch)
+            norm = "" if fetch else f" ({_cell(points, lambda x, e=rs[0]['env_id']: normalized_score(e, x))[1]})"
+            cells.append(f"{best} | {last}{norm}")
+        extra = " ".join(runs[0].get("extra") or [])
+        lrs = f"{runs[0]['learning_rate']:g} / {base[0]['learning_rate']:g}"
+        out.append(f"| {suite} | {dataset} | {model.upper() if model != 's4dm' else 'S4DM'} | {extra} | {lrs} | "
+                   f"{', '.join(map(str, seeds))} | {cells[0]} | {cells[1]} |")
+    if not out:
+        return []
+    head = ["", "Variants against their suite at the same budget and seeds (high target, mean ± s.e. over seeds; "
+            "MuJoCo: return, D4RL-normalised Last in brackets; Fetch: success within 50 steps):", "",
+            "| variant | data | model | arguments | lr: variant / suite | seeds | variant max (step) | variant last | "
+            "suite max (step) | suite last |", "|---|---|---|---|---|---|---:|---:|---:|---:|"]  # fmt: skip
+    return head + out
+
+
 def variants_section(rows: list[dict]) -> list[str]:
     """Runs made with `--variant` (a suite's runs with other train.py arguments), and Fetch runs at a rate the
     Fetch search did not choose (the `lr` suite's, before that search): one line each."""
@@ -897,7 +941,7 @@ def variants_section(rows: list[dict]) -> list[str]:
         )
         ret = f"{last_return(r):.2f}" if fetch else f"{last_return(r):.0f}"
         lines.append(f"| {r['name']} | {extra} | {r['learning_rate']:g} | {ret} | {success} | {r['wall_s']:.0f} |")
-    return lines + [""]
+    return lines + variant_means(rows) + [""]
 
 
 def budget_section(rows: list[dict], out: Path) -> list[str]:
@@ -911,10 +955,9 @@ def budget_section(rows: list[dict], out: Path) -> list[str]:
                 continue
             base = LONGER[r["suite"]]
         else:
-            bases = [b for b in SUITES if r["suite"] != b and r["suite"].startswith(b + "-")]
-            if not bases:
+            base = base_suite(r["suite"])
+            if base is None:
                 continue
-            base = max(bases, key=len)  # fetch-lr-TAG is a fetch-lr variant, not a fetch one
         suite = [s for s in suite_rows(rows, base) if s["dataset"] == r["dataset"] and s["model"] == r["model"]]
         if suite and r["max_steps"] > max(s["max_steps"] for s in suite):
             longer[r["dataset"]].setdefault(r["model"], (suite, []))[1].append(r)

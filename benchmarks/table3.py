@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -33,6 +34,7 @@ from hf_s4dm.training.hp_search import SEED000_BEST, SEED000_GRID, STUDY_FILE  #
 OUT = ROOT / "results" / "table3"
 DATASET = "walker2d-medium-replay"
 STEPS, EVAL_EVERY, BATCH = 1000, 500, 64
+GRID_POINTS = math.prod(len(v) for v in SEED000_GRID.values())  # 4 x 2 x 3
 DEFAULT_POINT = {
     "learning_rate": [3e-3],
     "d_state": [64],
@@ -98,7 +100,7 @@ def study_table(folder: Path) -> list[dict]:
 def report(out: Path = OUT) -> Path:
     grid, default = study_table(out / "grid"), study_table(out / "default")
     lines = ["# Seed 000 Table 3: S4DM hyperparameters on walker2d-medium-replay", "", PLAN]
-    lines += [f"{len(grid)} of 24 grid points and {len(default)} of 1 default point done "
+    lines += [f"{len(grid)} of {GRID_POINTS} grid points and {len(default)} of 1 default point done "
               f"(`python benchmarks/table3.py --report-only` rebuilds this from the studies).", ""]  # fmt: skip
     lines += [
         "Return at the high target (5000), 10 episodes an evaluation: Max over the evaluations (its step) and the Last;",
@@ -122,12 +124,15 @@ def report(out: Path = OUT) -> Path:
         )
     if grid:
         best = max(grid, key=lambda r: r["last"])
-        lines += ["", f"Best grid point by Last iteration so far: lr {best['learning_rate']:g}, d_state {best['d_state']}, "
+        so_far = "" if len(grid) == GRID_POINTS else " so far"
+        lines += ["", f"Best grid point by Last iteration{so_far}: lr {best['learning_rate']:g}, d_state {best['d_state']}, "
                   f"{best['n_layer']} layers, normalised {best['last']:.1f}."]  # fmt: skip
         if default:
             d = default[0]
             verdict = "beats" if best["last"] > d["last"] else "does not beat"
-            lines.append(f"It {verdict} the project's default at the same budget ({d['last']:.1f}).")
+            lines.append(f"It {verdict} the project's default at the same budget ({d['last']:.1f}), one seed. The "
+                         "default changes only where a point also wins over 3 seeds at the quality sweep's 2000 steps "
+                         "(`results/quality/README.md`, \"Variants\").")
     path = out / "README.md"
     out.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -468,3 +468,25 @@ def test_the_long_fetch_suite_repeats_the_expert_sets_at_three_times_the_steps(t
     budget = "\n".join(q.budget_section(rows, tmp_path))
     assert "| fetchpush-expert | S4DM | 6000, 1 | 3000: 0 %, 6000: 90 % | 90 % |" in budget, budget
     assert "| fetchpush-expert | S4DM | 2000, 1 | 1000: 0 %, 2000: 70 % | 70 % |" in budget
+
+
+def test_a_variant_is_set_beside_its_suite_at_the_same_seeds(tmp_path):
+    """A variant with 2 or more seeds gets one row with its own max and last beside the suite's runs of the same
+    dataset, model, budget and seeds; a one-seed variant, or one whose seeds the suite lacks, gets none."""
+    from benchmarks import quality as q
+
+    proto = q.protocol_of("fetch", "s4dm")
+    suite = [_fetch_row("fetch", "s4dm", 1e-3, s, "fetchpush-expert", seed=seed, protocol=proto)
+             for seed, s in ((0, 6), (1, 8), (2, 1))]  # fmt: skip
+    wide = [{**r, "suite": "fetch-wide", "name": r["name"] + "-wide", "extra": ["--d_state", "256"],
+             "learning_rate": 9e-4} for r in (_fetch_row("fetch", "s4dm", 1e-3, s, "fetchpush-expert", seed=seed,
+                                                         protocol=proto) for seed, s in ((0, 9), (1, 7)))]  # fmt: skip
+    lone = {**suite[0], "suite": "fetch-deep", "name": suite[0]["name"] + "-deep"}
+    unmatched = [{**r, "seed": r["seed"] + 5, "suite": "fetch-far", "name": r["name"] + "-far"} for r in wide]
+    text = "\n".join(q.variant_means(suite + wide + [lone] + unmatched))
+    # variant 9 and 7 of 10 at step 2000: 80 ± 10 %; the suite at the same seeds (0, 1; not seed 2): 70 ± 10 %
+    row = ("| fetch-wide | fetchpush-expert | S4DM | --d_state 256 | 0.0009 / 0.001 | 0, 1 | 80 ± 10 (2000) | 80 ± 10 | "
+           "70 ± 10 (2000) | 70 ± 10 |")  # fmt: skip
+    assert row in text, text
+    assert "fetch-deep" not in text and "fetch-far" not in text
+    assert q.variant_means(suite) == []
