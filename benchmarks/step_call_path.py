@@ -86,7 +86,7 @@ def main() -> None:
                 rows.append((f"step(), {route}, {ctx_name}", *alone_and_interleaved(call, other, args.repeats)))
         with torch.no_grad():
             a, cache = model.step(s, r, torch.zeros(1, dtype=torch.long))
-            step_args = (a.contiguous(), r, s, t, cache.prev_time, cache.keep[1], cache.layer_states, cache.weights)
+            step_args = (a.contiguous(), r, s, t, cache.prev_time, cache.keep[1], *cache.layer_states, cache.weights)
             if flag == "1" and cache.run.ahead is not None:
                 cache.run(*step_args)  # the package takes this rollout's weights
                 loader, tensors = cache.run.ahead.loader, [*step_args[:-1], *cache.run.ahead._tail_tensors]

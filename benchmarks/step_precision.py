@@ -72,7 +72,7 @@ def checkpoint_error(path: str, env_id: str, steps: int, target: float) -> str:
     err = (conv - ep["actions"]).abs()
     return (f"{path}: {cfg.mode}, {L} steps of {env_id}, return {ret:.1f}; step vs forward: max {err.max():.2e}, "
             f"mean {err.mean():.2e} (action std {ep['actions'].std():.3f}); state dtype "
-            f"{cache.layer_states.dtype}")  # fmt: skip
+            f"{cache.layer_states[0].dtype}")  # fmt: skip
 
 
 def main() -> None:

@@ -42,12 +42,12 @@ class S4DecisionOutput(ModelOutput):
 @dataclass
 class S4DecisionCache:
     """What `S4DecisionModel.step` carries from one call to the next, for one rollout: every block's SSM state
-    (layer_states (n_layer, 2, H/bl, B, N/2, bl) in the model's dtype: the re and im planes of the modes, see
-    ssm/ssm_step_real.py), the previous call's timesteps and time embedding (the action token of step t-1
+    (layer_states: n_layer tensors (2, H/bl, B, N/2, bl) in the model's dtype, the re and im planes of the modes,
+    see ssm/ssm_step_real.py; one tensor a block, so that the compiled step writes each where its block ends), the previous call's timesteps and time embedding (the action token of step t-1
     carries step t-1's time), the weights the rollout acts with (read once, at its start) and the function that
     runs the step (compiled for this batch size, device and dtype, or eager)."""
 
-    layer_states: torch.Tensor
+    layer_states: tuple[torch.Tensor, ...]
     prev_timesteps: torch.LongTensor | None = None
     steps: int = 0
     prev_time: torch.Tensor | None = None
@@ -355,10 +355,11 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         w = cache.weights
         # contiguous inputs: a compiled graph is specialised on strides too (a view of a batch would recompile it)
         args = (prev_actions.contiguous(), returns_to_go.contiguous(), states.contiguous(),
-                timesteps.contiguous(), cache.prev_time, cache.keep[0 if first else 1], cache.layer_states, w)  # fmt: skip
+                timesteps.contiguous(), cache.prev_time, cache.keep[0 if first else 1], *cache.layer_states, w)  # fmt: skip
         if cache.run is None:  # compiled once per input signature (batch size, device, dtype), or eager
             cache.run = _STEP.specialise(states.device, args)
-        action, cache.prev_time, cache.layer_states = cache.run(*args)
+        action, cache.prev_time, *layer_states = cache.run(*args)
+        cache.layer_states = tuple(layer_states)
         cache.prev_timesteps = timesteps
         cache.steps += 1
         return action, cache
@@ -371,7 +372,7 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
         H, N = self.hidden_size, self.config.d_state
         zero = weights.head_w.new_zeros(())
         return S4DecisionCache(
-            layer_states=torch.stack([zero_state(batch_size, H, N, device, zero.dtype) for _ in self.blocks]),
+            layer_states=tuple(zero_state(batch_size, H, N, device, zero.dtype) for _ in self.blocks),
             prev_time=zero.new_zeros(batch_size, H),
             weights=weights,
             keep=(zero, zero + 1),
@@ -464,17 +465,19 @@ def recurrent_step(
     timesteps: torch.LongTensor,
     prev_time: torch.Tensor,
     keep: torch.Tensor,
-    layer_states: torch.Tensor,
-    w: _StepWeights,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    *layer_states_and_weights: torch.Tensor | _StepWeights,
+) -> tuple[torch.Tensor, ...]:
     """One environment step of S4DM as one graph: the embeddings, every block (its SSM over the step's tokens in
     the closed form of ssm/ssm_step_real.py) and the action head, in eval mode (no dropout). `forward` is its reference.
 
     prev_actions (B, act_dim) a_{t-1}, returns_to_go (B, 1), states (B, state_dim), timesteps (B,),
     prev_time (B, H) the previous step's time embedding; keep () is 0 at a rollout's first step (there is no
-    a_{-1}) and 1 after; layer_states (n_layer, 2, H/bl, B, N/2, bl); w the rollout's weights. Returns (action_preds (B, act_dim), this
-    step's time embedding (B, H), the new layer states).
+    a_{-1}) and 1 after; then each block's state (2, H/bl, B, N/2, bl), then w the rollout's weights. Returns
+    (action_preds (B, act_dim), this step's time embedding (B, H), each block's new state). The states come and
+    go one tensor a block: stacked, the kernel that writes the stack takes every block's last token update with
+    it, and each block's state after its next-to-last token makes a round trip through memory (BENCHMARKS.md).
     """
+    *layer_states, w = layer_states_and_weights
     B, spec = states.shape[0], w.spec
     inputs = torch.cat([prev_actions, returns_to_go, states], dim=-1)  # (B, act_dim + 1 + state_dim)
     E = F.linear(inputs, w.embed_w, w.embed_b).view(B, 3, -1)  # (B, {a_{t-1}, R_t, s_t}, H)
@@ -506,7 +509,7 @@ def recurrent_step(
             x = _layer_norm(x, w.norm[i], spec.eps)
     x = _layer_norm(x[:, -1], w.final_ln, spec.eps)  # (B, H)
     action = F.linear(x, w.head_w, w.head_b)  # (B, act_dim)
-    return (torch.tanh(action) if spec.action_tanh else action), time, torch.stack(new_states)
+    return (torch.tanh(action) if spec.action_tanh else action), time, *new_states
 
 
 def _ssm_tokens(
