@@ -2,9 +2,10 @@
 
     python benchmarks/step_ab.py --against REV [--modes dplr diag] [--batch 1 16] [--t 100] [--repeats 200]
 
-For a change to the step's graph (hf_s4dm/models/s4dm/modeling_s4dm.py): that file as it is at REV is loaded as
-a second module beside the current one (every other module is the working tree's, so only changes to that file
-are compared), both models get the same weights, and each is advanced to position t. Then one action of each
+For a change to the step (the model, its SSM layers and the step's graph, all under hf_s4dm/models/s4dm/): that
+folder as it is at REV is loaded as a second package beside the current one (the configuration class and every
+module outside it are the working tree's, so only changes under that folder are compared), both models get the
+same weights, and each is advanced to position t. Then one action of each
 is timed, alternating, in two settings: after a DT K = 20 call each (the caches as a rollout leaves them, as in
 step_latency.py), and back to back. Before timing it checks that both give the same actions. Hidden 128, 3
 layers, 1 thread, as step_latency.py.
@@ -18,6 +19,7 @@ import importlib.util
 import subprocess
 import sys
 import tempfile
+import types
 from pathlib import Path
 
 import torch
@@ -25,32 +27,31 @@ from transformers import DecisionTransformerModel
 
 from hf_s4dm import S4DecisionConfig
 from hf_s4dm.models.dt import dt_config
-from hf_s4dm.models.s4dm import modeling_s4dm
+from hf_s4dm.models.s4dm import configuration_s4dm, modeling_s4dm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.step_latency import ACT_DIM, STATE_DIM, K, dt_call, timed_interleaved  # noqa: E402
 
-FILE = "hf_s4dm/models/s4dm/modeling_s4dm.py"
+FOLDER = "hf_s4dm/models/s4dm"
 
 
 def module_at(rev: str, folder: Path):
-    """modeling_s4dm.py as it is at `rev`, imported as a module of the same package (its relative imports
-    resolve to the working tree's modules)."""
+    """modeling_s4dm.py as it is at `rev`, imported with the rest of FOLDER at `rev` as a second package: its
+    relative imports resolve within that copy, except the configuration (the working tree's class, so that one
+    config builds both models) and imports from outside FOLDER (the working tree's)."""
     try:
-        source = subprocess.run(["git", "show", f"{rev}:{FILE}"], cwd=ROOT, capture_output=True, text=True,
-                                check=True).stdout  # fmt: skip
+        archive = subprocess.run(["git", "archive", rev, FOLDER], cwd=ROOT, capture_output=True, check=True).stdout
     except subprocess.CalledProcessError as err:
-        raise SystemExit(f"--against {rev}: git cannot show {FILE} there ({err.stderr.strip()})") from err
-    path = folder / "modeling_s4dm_before.py"
-    path.write_text(source)
-    name = "hf_s4dm.models.s4dm._modeling_s4dm_before"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+        raise SystemExit(f"--against {rev}: git cannot read {FOLDER} there ({err.stderr.decode().strip()})") from err
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive, check=True)
+    name = "hf_s4dm.models._s4dm_before"
+    package = types.ModuleType(name)
+    package.__path__ = [str(folder / FOLDER)]  # a package whose __init__ is not run (it registers the classes)
+    sys.modules[name] = package
+    sys.modules[f"{name}.configuration_s4dm"] = configuration_s4dm
+    return importlib.import_module(f"{name}.modeling_s4dm")
 
 
 def advanced(model, B: int, t: int):
