@@ -381,12 +381,14 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
 
 # ---------------------------------------------------------------------- the recurrent step as one graph
 # The modes whose step takes its tokens one at a time, through the closed form of a 1-token run, instead of one
-# closed form for the whole run. For dplr, Ā = diag + rank 1, so a run of c tokens carries rank c: its closed
-# form holds 4c + 1 planes per layer (13 for 3 tokens) and makes as many passes over the state as c 1-token runs,
-# whose form holds 5. With the caches cold between environment steps the planes are what a step waits for, so
-# token by token is faster at every batch size measured (1-50). Diag has no low-rank part: its closed form holds
-# 2c + 1 planes and makes fewer passes over the state than c runs, and is the faster at batch >= 2.
-TOKEN_BY_TOKEN_MODES = ("dplr",)
+# closed form for the whole run: none. For dplr, Ā = diag + rank 1, so a run of c tokens carries rank c: its closed
+# form holds 4c + 1 planes per layer (13 for 3 tokens) where a 1-token run's holds 5, but it reads the state once
+# for all its sums and writes it once, where c 1-token runs make 2c passes and write c - 1 intermediate states.
+# Sessions 11-28 stepped dplr token by token, measured faster then; since each block's state is its own graph
+# output (session 28), the closed form is the faster at every batch size measured (1, 4, 16, 50: 0.52-0.99x the
+# time after a DT call, 0.89-0.94x back to back; `benchmarks/step_ab.py`, BENCHMARKS.md). Diag has no low-rank
+# part: its closed form holds 2c + 1 planes. `benchmarks/step_latency.py --dplr-form tokens` sets ("dplr",).
+TOKEN_BY_TOKEN_MODES = ()
 
 
 class _StepSpec(NamedTuple):
