@@ -11,9 +11,8 @@ so the printed ratios hold even where absolute times drift on a shared machine.
 `step` compiles its graph on the first call of a rollout for each batch size (see hf_s4dm/ssm/ssm_compile.py);
 that call is timed on its own, after the layers' discretisation (paid once per set of weights). Inductor keeps
 what it compiled on disk, so a second run of this script compiles faster; `TORCHINDUCTOR_CACHE_DIR=$(mktemp -d)`
-gives the cold cost. HF_S4DM_COMPILE=0 times the eager step. `--dplr-form tokens` times dplr's step token by
-token (three 1-token closed forms) instead of one closed form for the step's 3 tokens (`TOKEN_BY_TOKEN_MODES` in
-hf_s4dm/models/s4dm/modeling_s4dm.py).
+gives the cold cost. HF_S4DM_COMPILE=0 times the eager step. `--dplr-form closed` times dplr's step with one closed
+form for the step's 3 tokens instead of token by token (`TOKEN_BY_TOKEN_MODES` in hf_s4dm/models/s4dm/modeling_s4dm.py).
 """
 
 from __future__ import annotations
@@ -111,11 +110,12 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--modes", nargs="+", default=["dplr", "diag"], choices=["dplr", "diag"])
     parser.add_argument(
-        "--dplr-form", default="closed", choices=["closed", "tokens"],
-        help="dplr's step in one closed form for the step's tokens (the default) or token by token",
+        "--dplr-form", default="tokens", choices=["tokens", "closed"],
+        help="dplr's step token by token (the default) or in one closed form for the step's tokens",
     )  # fmt: skip
     args = parser.parse_args()
-    modeling_s4dm.TOKEN_BY_TOKEN_MODES = ("dplr",) if args.dplr_form == "tokens" else ()
+    if args.dplr_form == "closed":
+        modeling_s4dm.TOKEN_BY_TOKEN_MODES = ()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     max_len = max(args.t) + 1

@@ -381,14 +381,17 @@ class S4DecisionModel(S4DecisionPreTrainedModel):
 
 # ---------------------------------------------------------------------- the recurrent step as one graph
 # The modes whose step takes its tokens one at a time, through the closed form of a 1-token run, instead of one
-# closed form for the whole run: none. For dplr, Ā = diag + rank 1, so a run of c tokens carries rank c: its closed
+# closed form for the whole run. For dplr, Ā = diag + rank 1, so a run of c tokens carries rank c: its closed
 # form holds 4c + 1 planes per layer (13 for 3 tokens) where a 1-token run's holds 5, but it reads the state once
-# for all its sums and writes it once, where c 1-token runs make 2c passes and write c - 1 intermediate states.
-# Sessions 11-28 stepped dplr token by token, measured faster then; since each block's state is its own graph
-# output (session 28), the closed form is the faster at every batch size measured (1, 4, 16, 50: 0.52-0.99x the
-# time after a DT call, 0.89-0.94x back to back; `benchmarks/step_ab.py`, BENCHMARKS.md). Diag has no low-rank
-# part: its closed form holds 2c + 1 planes. `benchmarks/step_latency.py --dplr-form tokens` sets ("dplr",).
-TOKEN_BY_TOKEN_MODES = ()
+# for its sums and writes it once, where c 1-token runs make 2c passes. So the closed form wins where a step finds
+# the caches cold and loses where it finds them warm. Since each block's state is its own graph output (session
+# 28) it was measured both ways on two machines (BENCHMARKS.md, `benchmarks/step_ab.py`, `eval_overhead.py`):
+# after a DT call the closed form took 0.52-0.99x the time on one and 0.91-1.12x on the other, but back to back
+# 0.89-0.95x and 1.23-1.24x, and in a Hopper evaluation (a simulator between steps keeps the caches warm) it was
+# no faster on the first and up to 1.3x slower on the second. Token by token stays. Diag has no low-rank part:
+# its closed form holds 2c + 1 planes and makes fewer passes over the state than c runs, and is the faster at
+# batch >= 2. `benchmarks/step_latency.py --dplr-form closed` sets ().
+TOKEN_BY_TOKEN_MODES = ("dplr",)
 
 
 class _StepSpec(NamedTuple):
